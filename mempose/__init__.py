@@ -1,0 +1,1 @@
+"""MemPose: memory-augmented category-level 9-DoF object pose estimation."""

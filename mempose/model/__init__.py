@@ -1,0 +1,1 @@
+"""The MemPose network in PyTorch (training side)."""

@@ -1,0 +1,222 @@
+"""Geometric-aware feature aggregation (GAFA), AG-Pose spec section 5.
+
+Each :class:`GAFABlock` refines the keypoint features in three residual steps:
+
+1. local: every keypoint pools its k nearest input points (features + relative
+   position encoding), weighted by a softmax over k of cosine similarity / tau;
+2. global: an absolute keypoint position encoding plus the mean relative
+   encoding over all keypoint pairs, and the mean keypoint feature, are fused
+   with the local feature by ``fuse_mlp``;
+3. output: a two-layer ReLU MLP with a residual.
+
+Shape conventions (channels-last at every module boundary):
+
+* ``B`` batch, ``N`` points (1024), ``M`` keypoints (96), ``C`` width (256), ``k`` neighbours.
+* Keypoint features ``(B, M, C)``, keypoints ``(B, M, 3)``, point features
+  ``(B, N, C)``, points ``(B, N, 3)``; points are rows, all xyz in the same
+  centred frame and units (metres).
+
+AG-Pose writes the BN-carrying MLPs as ``Conv1d(kernel_size=1)`` on ``(B, C, M)``.
+Here they are ``nn.Linear`` on ``(B, M, C)`` followed by
+:class:`ChannelsLastBatchNorm1d`, which runs ``BatchNorm1d`` on a transposed view:
+a 1x1 Conv1d is the same affine map, and the BN statistics are taken over the
+same (B, M) positions per channel, so the two are numerically identical (only
+the weight tensor shape differs: (C_out, C_in) instead of (C_out, C_in, 1)).
+
+Name map to AG-Pose's ``GAFA_block``: ``query_mlp`` = fc_in, ``nbr_pos_mlp`` =
+fc_delta, ``nbr_feat_mlp`` = fc_delta_1, ``kpt_rel_pos_mlp`` = fc_delta_l,
+``kpt_abs_pos_mlp`` = fc_delta_abs, ``fuse_mlp`` = fuse_mlp, ``out_mlp`` = out_mlp.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["ChannelsLastBatchNorm1d", "GAFABlock", "GeometricAwareFeatureAggregation"]
+
+# Per-vector norm clamp used by torch.nn.functional.cosine_similarity.
+COSINE_EPS = 1e-8
+
+
+class ChannelsLastBatchNorm1d(nn.BatchNorm1d):
+    """``BatchNorm1d`` over the last axis of a channels-last ``(B, L, C)`` tensor.
+
+    Statistics are per channel over all B*L positions, exactly as ``BatchNorm1d``
+    on the ``(B, C, L)`` layout. The state dict is that of ``nn.BatchNorm1d``.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, L, C) -> (B, L, C)
+        return super().forward(x.transpose(1, 2)).transpose(1, 2)
+
+
+def _knn_indices(query_xyz: Tensor, points: Tensor, k: int) -> Tensor:
+    """Indices of the k nearest points (Euclidean) to each query, nearest first.
+
+    Args:
+        query_xyz: (B, M, 3).
+        points: (B, N, 3).
+        k: neighbours per query (static, k <= N).
+
+    Returns:
+        (B, M, k) int64 indices into the N axis.
+    """
+    # Explicit differences instead of |a|^2 - 2ab + |b|^2: no cancellation, and
+    # (B, M, N, 3) is small at M=96, N=1024.
+    sq_dist = (query_xyz.unsqueeze(2) - points.unsqueeze(1)).square().sum(-1)  # (B, M, N)
+    return sq_dist.topk(k, dim=-1, largest=False, sorted=True).indices
+
+
+def _gather_rows(values: Tensor, idx: Tensor) -> Tensor:
+    """Pick rows of ``values`` per batch element.
+
+    Args:
+        values: (B, N, D).
+        idx: (B, M, k) int64 indices into N.
+
+    Returns:
+        (B, M, k, D) with ``out[b, m, j] = values[b, idx[b, m, j]]``.
+    """
+    num_kpts, k = idx.shape[1], idx.shape[2]
+    flat_idx = idx.reshape(idx.shape[0], num_kpts * k, 1).expand(-1, -1, values.shape[-1])
+    picked = torch.gather(values, 1, flat_idx)  # (B, M*k, D)
+    return picked.reshape(idx.shape[0], num_kpts, k, values.shape[-1])
+
+
+def _pos_mlp(d_model: int, hidden: int) -> nn.Sequential:
+    """xyz encoder 3 -> hidden -> C -> C with ReLU between layers (none at the end)."""
+    return nn.Sequential(
+        nn.Linear(3, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, d_model),
+        nn.ReLU(),
+        nn.Linear(d_model, d_model),
+    )
+
+
+class GAFABlock(nn.Module):
+    """One local + global aggregation block.
+
+    Args:
+        d_model: keypoint / point feature width C.
+        k: nearest neighbours pooled by every keypoint.
+        tau: softmax temperature of the local cosine weights. AG-Pose uses 5.0;
+            since cosine lies in [-1, 1] the weights are close to uniform.
+        pos_hidden: first hidden width of the three xyz encoders (AG-Pose: 64).
+    """
+
+    def __init__(self, d_model: int = 256, k: int = 16, tau: float = 5.0, pos_hidden: int = 64) -> None:
+        super().__init__()
+        self.k = k
+        self.tau = tau
+        self.query_mlp = nn.Sequential(
+            nn.Linear(d_model, d_model),
+            ChannelsLastBatchNorm1d(d_model),
+            nn.ReLU(),
+            nn.Linear(d_model, d_model),
+        )
+        self.nbr_pos_mlp = _pos_mlp(d_model, pos_hidden)
+        self.nbr_feat_mlp = nn.Sequential(
+            nn.Linear(2 * d_model, d_model),
+            nn.ReLU(),
+            nn.Linear(d_model, d_model),
+        )
+        self.kpt_rel_pos_mlp = _pos_mlp(d_model, pos_hidden)
+        self.kpt_abs_pos_mlp = _pos_mlp(d_model, pos_hidden)
+        self.fuse_mlp = nn.Sequential(
+            nn.Linear(3 * d_model, d_model),
+            ChannelsLastBatchNorm1d(d_model),
+            nn.ReLU(),
+            nn.Linear(d_model, d_model),
+            ChannelsLastBatchNorm1d(d_model),
+            nn.ReLU(),
+        )
+        self.out_mlp = nn.Sequential(
+            nn.Linear(d_model, d_model),
+            nn.ReLU(),
+            nn.Linear(d_model, d_model),
+        )
+
+    def forward(self, kpt_feats: Tensor, keypoints: Tensor, point_feats: Tensor, points: Tensor) -> Tensor:
+        """
+        Args:
+            kpt_feats: (B, M, C) keypoint features.
+            keypoints: (B, M, 3) keypoint positions. AG-Pose feeds them
+                *detached*; detaching is the caller's job, not done here.
+            point_feats: (B, N, C) fused point features (not updated by GAFA).
+            points: (B, N, 3) points, same frame as ``keypoints``.
+
+        Returns:
+            (B, M, C) refined keypoint features.
+        """
+        # 1. local kNN aggregation
+        knn_idx = _knn_indices(keypoints, points, self.k)  # (B, M, k)
+        nbr_xyz = _gather_rows(points, knn_idx)  # (B, M, k, 3)
+        nbr_feats = _gather_rows(point_feats, knn_idx)  # (B, M, k, C)
+
+        query = self.query_mlp(kpt_feats)  # (B, M, C)
+        nbr_pos = self.nbr_pos_mlp(keypoints.unsqueeze(2) - nbr_xyz)  # (B, M, k, C)
+        nbr_feats = self.nbr_feat_mlp(torch.cat([nbr_feats, nbr_pos], dim=-1))  # (B, M, k, C)
+
+        cosine = (
+            F.normalize(query, dim=-1, eps=COSINE_EPS).unsqueeze(2)
+            * F.normalize(nbr_feats, dim=-1, eps=COSINE_EPS)
+        ).sum(-1)  # (B, M, k)
+        weights = torch.softmax(cosine / self.tau, dim=-1)
+        local_feats = torch.matmul(weights.unsqueeze(2), nbr_feats).squeeze(2)  # (B, M, C)
+        feats = F.relu(local_feats + kpt_feats)
+
+        # 2. global aggregation over keypoints
+        abs_pos = self.kpt_abs_pos_mlp(keypoints)  # (B, M, C)
+        pair_offsets = keypoints.unsqueeze(2) - keypoints.unsqueeze(1)  # (B, M, M, 3): K_i - K_j
+        rel_pos = self.kpt_rel_pos_mlp(pair_offsets).mean(dim=2)  # mean over j -> (B, M, C)
+        global_feat = feats.mean(dim=1, keepdim=True).expand_as(feats)  # (B, M, C)
+        fused = self.fuse_mlp(torch.cat([feats, global_feat, abs_pos + rel_pos], dim=-1))
+        feats = F.relu(fused + feats)
+
+        # 3. output MLP
+        return F.relu(feats + self.out_mlp(feats))
+
+
+class GeometricAwareFeatureAggregation(nn.Module):
+    """A chain of :class:`GAFABlock`, one per entry of ``ks``.
+
+    Only the keypoint features are carried from block to block; every block sees
+    the same keypoints, the same raw point features and the same points.
+
+    Args:
+        d_model: feature width C.
+        ks: neighbours per block (AG-Pose: (16, 32)).
+        tau: local softmax temperature of every block.
+        pos_hidden: first hidden width of the xyz encoders.
+    """
+
+    def __init__(
+        self,
+        d_model: int = 256,
+        ks: Sequence[int] = (16, 32),
+        tau: float = 5.0,
+        pos_hidden: int = 64,
+    ) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList([GAFABlock(d_model, int(k), tau, pos_hidden) for k in ks])
+
+    def forward(self, kpt_feats: Tensor, keypoints: Tensor, point_feats: Tensor, points: Tensor) -> Tensor:
+        """
+        Args:
+            kpt_feats: (B, M, C) keypoint features from the detector.
+            keypoints: (B, M, 3) keypoints; the caller passes them detached
+                (AG-Pose stops the GAFA gradient into keypoint positions).
+            point_feats: (B, N, C) fused point features.
+            points: (B, N, 3) points in the keypoints' frame.
+
+        Returns:
+            (B, M, C) aggregated keypoint features.
+        """
+        for block in self.blocks:
+            kpt_feats = block(kpt_feats, keypoints, point_feats, points)
+        return kpt_feats

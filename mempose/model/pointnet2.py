@@ -1,0 +1,276 @@
+"""PointNet++ MSG point branch of AG-Pose in pure torch (exportable to ONNX, no CUDA extension).
+
+Four multi-scale set-abstraction (SA) levels shrink the cloud 1024 -> 512 -> 256 -> 128 -> 64
+points, and four feature-propagation (FP) levels bring the features back to every input point:
+
+====  =======  ============  ========  ===================  ======
+SA    npoint   radii (m)     nsample   MLP per scale        out C
+====  =======  ============  ========  ===================  ======
+1     512      0.01, 0.02    16, 32    3 -> 16, 16, 32       64
+2     256      0.02, 0.04    16, 32    67 -> 32, 32, 64      128
+3     128      0.04, 0.08    16, 32    131 -> 64, 64, 128    256
+4     64       0.08, 0.16    16, 32    259 -> 128, 128, 256  512
+====  =======  ============  ========  ===================  ======
+
+FP (coarse to fine): 64 -> 128 points [768 -> 512, 512], 128 -> 256 [640 -> 256, 256],
+256 -> 512 [320 -> 256, 256], 512 -> 1024 [256 -> 128, 128] (the last has no skip features).
+
+Conventions:
+* points are (B, N, 3) rows in metres, centred on the object (not scaled); the radii are metres;
+* features at module boundaries are channels last, (B, N, C); the shared MLPs run channels first;
+* SharedMLP layer = 1x1 convolution **without bias** + BatchNorm + ReLU, every layer including the
+  last (votenet's ``pytorch_utils.SharedMLP`` with ``bn=True``);
+* grouping uses ``use_xyz=True``: the neighbour-minus-centre offset (3 channels) comes **before**
+  the grouped features of each neighbour;
+* the FPS chain is an input: ``fps_idx[l]`` (B, npoints[l]) int64 indexes the level l-1 points
+  (the input cloud for l = 0; see :mod:`mempose.runtime.fps`), so the exported graph holds no
+  sampling loop.
+"""
+
+from __future__ import annotations
+
+from typing import List, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from mempose.model.ops.ball_query import ball_query
+from mempose.model.ops.fps import fps_index_chain
+from mempose.model.ops.group import gather_points, group_points
+from mempose.model.ops.knn import interpolate_features, pairwise_sq_dists
+
+__all__ = ["PointNet2MSG", "PointNetFeaturePropagation", "PointNetSetAbstractionMSG", "SharedMLP"]
+
+#: AG-Pose defaults (agpose_spec.md section 3).
+SA_NPOINTS: Tuple[int, ...] = (512, 256, 128, 64)
+SA_RADII: Tuple[Tuple[float, ...], ...] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
+SA_NSAMPLES: Tuple[Tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
+SA_MLPS: Tuple[Tuple[Tuple[int, ...], ...], ...] = (
+    ((16, 16, 32), (16, 16, 32)),
+    ((32, 32, 64), (32, 32, 64)),
+    ((64, 64, 128), (64, 64, 128)),
+    ((128, 128, 256), (128, 128, 256)),
+)
+FP_MLPS: Tuple[Tuple[int, ...], ...] = ((512, 512), (256, 256), (256, 256), (128, 128))
+
+
+class SharedMLP(nn.Module):
+    """Per-element MLP: (1x1 conv without bias, BatchNorm, ReLU) for every layer.
+
+    The bias is dropped because the BatchNorm that follows absorbs it.
+
+    Args:
+        in_channels: input width C_in.
+        widths: output width of each layer; the last is C_out.
+        dims: 2 for (B, C, S, K) grouped input (Conv2d), 1 for (B, C, N) input (Conv1d).
+    """
+
+    def __init__(self, in_channels: int, widths: Sequence[int], dims: int = 2) -> None:
+        super().__init__()
+        if dims not in (1, 2):
+            raise ValueError(f"dims must be 1 or 2, got {dims}")
+        if in_channels < 1 or len(widths) == 0 or min(widths) < 1:
+            raise ValueError(f"bad SharedMLP widths: {in_channels} -> {list(widths)}")
+        conv = nn.Conv2d if dims == 2 else nn.Conv1d
+        norm = nn.BatchNorm2d if dims == 2 else nn.BatchNorm1d
+        layers: List[nn.Module] = []
+        width_in = in_channels
+        for width in widths:
+            layers += [conv(width_in, width, kernel_size=1, bias=False), norm(width), nn.ReLU()]
+            width_in = width
+        self.layers = nn.Sequential(*layers)
+        self.in_channels = in_channels
+        self.out_channels = int(widths[-1])
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x: (B, C_in, S, K) or (B, C_in, N), channels first -> same layout with C_out."""
+        return self.layers(x)
+
+
+class PointNetSetAbstractionMSG(nn.Module):
+    """One multi-scale set-abstraction level: ball query + group + SharedMLP + max-pool per scale.
+
+    The centres are given as indices (a precomputed FPS level). The squared-distance matrix
+    between centres and points is computed once and shared by all radii.
+
+    Args:
+        in_channels: feature width C of the incoming points (0 for xyz only).
+        radii: ball radius per scale (metres), strictly positive.
+        nsamples: neighbours per scale.
+        mlp_widths: per scale, the SharedMLP widths applied to the (3 + C)-channel groups.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        radii: Sequence[float],
+        nsamples: Sequence[int],
+        mlp_widths: Sequence[Sequence[int]],
+    ) -> None:
+        super().__init__()
+        if not (len(radii) == len(nsamples) == len(mlp_widths)) or len(radii) == 0:
+            raise ValueError(
+                f"radii, nsamples and mlp_widths need one entry per scale, got "
+                f"{len(radii)}, {len(nsamples)}, {len(mlp_widths)}"
+            )
+        if min(radii) <= 0 or min(nsamples) < 1:
+            raise ValueError(f"radii must be > 0 and nsamples >= 1, got {radii}, {nsamples}")
+        self.radii = tuple(float(r) for r in radii)
+        self.nsamples = tuple(int(k) for k in nsamples)
+        self.in_channels = in_channels
+        # use_xyz=True: every group carries the 3 relative coordinates in front of the features.
+        self.mlps = nn.ModuleList(SharedMLP(3 + in_channels, widths) for widths in mlp_widths)
+        self.out_channels = sum(mlp.out_channels for mlp in self.mlps)
+
+    def forward(
+        self, xyz: Tensor, feats: Optional[Tensor], centre_idx: Tensor
+    ) -> Tuple[Tensor, Tensor]:
+        """
+        Args:
+            xyz: (B, N, 3) incoming points.
+            feats: (B, N, C) their features (channels last), or None when C = 0.
+            centre_idx: (B, S) int64 indices into N of the centres (FPS level).
+
+        Returns:
+            centre_xyz: (B, S, 3) centre coordinates.
+            centre_feats: (B, S, sum of the scales' C_out), scales concatenated in order.
+        """
+        centre_xyz = gather_points(xyz, centre_idx)
+        sq_dists = pairwise_sq_dists(centre_xyz.detach(), xyz.detach())  # shared by all radii
+        scale_feats = []
+        for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
+            nbr_idx = ball_query(centre_xyz, xyz, radius, nsample, sq_dists=sq_dists)
+            grouped = group_points(xyz, nbr_idx) - centre_xyz.unsqueeze(2)  # (B, S, K, 3)
+            if feats is not None:
+                grouped = torch.cat([grouped, group_points(feats, nbr_idx)], dim=-1)
+            pooled = mlp(grouped.permute(0, 3, 1, 2)).amax(dim=-1)  # (B, C_out, S)
+            scale_feats.append(pooled)
+        return centre_xyz, torch.cat(scale_feats, dim=1).transpose(1, 2)
+
+
+class PointNetFeaturePropagation(nn.Module):
+    """One feature-propagation level: 3-NN inverse-distance interpolation, skip concat, SharedMLP.
+
+    Args:
+        in_channels: width of the interpolated coarse features plus the skip features.
+        mlp_widths: SharedMLP widths.
+    """
+
+    def __init__(self, in_channels: int, mlp_widths: Sequence[int]) -> None:
+        super().__init__()
+        self.mlp = SharedMLP(in_channels, mlp_widths, dims=1)
+        self.in_channels = in_channels
+        self.out_channels = self.mlp.out_channels
+
+    def forward(
+        self,
+        fine_xyz: Tensor,
+        coarse_xyz: Tensor,
+        fine_feats: Optional[Tensor],
+        coarse_feats: Tensor,
+    ) -> Tensor:
+        """
+        Args:
+            fine_xyz: (B, S, 3) points receiving features.
+            coarse_xyz: (B, R, 3) points carrying features, R >= 3.
+            fine_feats: (B, S, C_skip) skip features of the fine level, or None.
+            coarse_feats: (B, R, C) features of the coarse level.
+
+        Returns:
+            (B, S, C_out) features of the fine level, channels last.
+        """
+        merged = interpolate_features(fine_xyz, coarse_xyz, coarse_feats)
+        if fine_feats is not None:
+            merged = torch.cat([merged, fine_feats], dim=-1)  # interpolated first, then skip
+        return self.mlp(merged.transpose(1, 2)).transpose(1, 2)
+
+
+class PointNet2MSG(nn.Module):
+    """AG-Pose's PointNet++ MSG encoder: per-point features for a centred object cloud.
+
+    Args:
+        npoints: centres per SA level; level l samples the level l-1 points.
+        radii: per SA level, the ball radius of each scale (metres).
+        nsamples: per SA level, the neighbours of each scale.
+        sa_mlps: per SA level, per scale, the SharedMLP output widths (the 3 + C input width is
+            implied by the previous level).
+        fp_mlps: per FP level in application order (coarsest first), the SharedMLP widths; the input
+            width (interpolated + skip) is implied. The last level's last width is ``out_channels``.
+        num_input_points: N of the clouds this network is built for (checked against nsample).
+    """
+
+    def __init__(
+        self,
+        npoints: Sequence[int] = SA_NPOINTS,
+        radii: Sequence[Sequence[float]] = SA_RADII,
+        nsamples: Sequence[Sequence[int]] = SA_NSAMPLES,
+        sa_mlps: Sequence[Sequence[Sequence[int]]] = SA_MLPS,
+        fp_mlps: Sequence[Sequence[int]] = FP_MLPS,
+        num_input_points: int = 1024,
+    ) -> None:
+        super().__init__()
+        num_levels = len(npoints)
+        per_level = (len(radii), len(nsamples), len(sa_mlps), len(fp_mlps))
+        if num_levels == 0 or any(count != num_levels for count in per_level):
+            raise ValueError(
+                f"npoints, radii, nsamples, sa_mlps and fp_mlps need one entry per level, got "
+                f"{len(npoints)}, {len(radii)}, {len(nsamples)}, {len(sa_mlps)}, {len(fp_mlps)}"
+            )
+        if min(npoints) < 3:
+            raise ValueError(f"every level needs >= 3 points for three-NN, got {npoints}")
+        level_sizes = [int(num_input_points)] + [int(n) for n in npoints]
+        for level, ks in enumerate(nsamples):
+            if max(ks) > level_sizes[level]:
+                raise ValueError(
+                    f"SA level {level}: nsample {max(ks)} exceeds the "
+                    f"{level_sizes[level]} points it searches"
+                )
+        self.npoints = tuple(int(n) for n in npoints)
+
+        self.sa_layers = nn.ModuleList()
+        sa_widths = [0]  # feature width per level; the input cloud carries xyz only
+        for level in range(num_levels):
+            sa = PointNetSetAbstractionMSG(
+                sa_widths[-1], radii[level], nsamples[level], sa_mlps[level]
+            )
+            self.sa_layers.append(sa)
+            sa_widths.append(sa.out_channels)
+
+        # FP step i goes from level L-i to level L-i-1; the level-0 skip (input cloud) is empty.
+        self.fp_layers = nn.ModuleList()
+        coarse_width = sa_widths[-1]
+        for step in range(num_levels):
+            skip_width = sa_widths[num_levels - 1 - step]
+            fp = PointNetFeaturePropagation(coarse_width + skip_width, fp_mlps[step])
+            self.fp_layers.append(fp)
+            coarse_width = fp.out_channels
+        self.out_channels = coarse_width
+
+    def forward(self, points: Tensor, fps_idx: Optional[Sequence[Tensor]] = None) -> Tensor:
+        """
+        Args:
+            points: (B, N, 3) centred object points in metres.
+            fps_idx: the FPS chain, one (B, npoints[l]) int64 tensor per level, ``fps_idx[l]``
+                indexing the level l-1 points (:func:`mempose.runtime.fps.fps_index_chain`). When
+                None it is computed here with the torch FPS (training convenience; never exported).
+
+        Returns:
+            (B, N, out_channels) per-point features, channels last (128 by default).
+        """
+        if fps_idx is None:
+            fps_idx = fps_index_chain(points, self.npoints)
+        if len(fps_idx) != len(self.sa_layers):
+            raise ValueError(f"expected {len(self.sa_layers)} FPS levels, got {len(fps_idx)}")
+        level_xyz: List[Tensor] = [points]
+        level_feats: List[Optional[Tensor]] = [None]
+        for sa, centre_idx in zip(self.sa_layers, fps_idx):
+            xyz, feats = sa(level_xyz[-1], level_feats[-1], centre_idx)
+            level_xyz.append(xyz)
+            level_feats.append(feats)
+
+        feats = level_feats[-1]
+        num_levels = len(self.sa_layers)
+        for step, fp in enumerate(self.fp_layers):
+            fine = num_levels - 1 - step
+            feats = fp(level_xyz[fine], level_xyz[fine + 1], level_feats[fine], feats)
+        return feats

@@ -1,0 +1,1 @@
+"""CPU deployment runtime: onnxruntime, NumPy, OpenCV and open3d only (never torch)."""

@@ -1,0 +1,179 @@
+"""Farthest point sampling in NumPy: the canonical index chain shared by the runtime and training.
+
+The exported point encoder takes its FPS indices as graph inputs, so the CPU runtime (this file)
+and training (:mod:`mempose.model.ops.fps`, torch) must produce bit-identical index chains. Both
+follow one definition:
+
+* The points are rounded to float32 (what the network sees) and promoted to float64.
+* The squared distance is evaluated as ``dx*dx + dy*dy + dz*dz``, summed left to right.
+* Sampling starts at index 0. Every step updates each point's min-distance to the selected set and
+  picks the point with the largest one; ties go to the lowest index (``argmax``'s first-max rule).
+* The selected indices are returned **sorted ascending** (the order open3d returns its points in;
+  set-abstraction and feature-propagation layers do not depend on the row order of centres).
+
+Repeats: once every distinct location has been taken, every min-distance is 0 and the first-max
+rule picks index 0 for each remaining step. So on a cloud with U distinct locations and
+``npoint > U`` the result holds U distinct indices plus ``npoint - U`` extra copies of 0, which
+lead the sorted output. The same rule covers ``npoint > N``.
+
+This module must not import torch (the runtime never loads it); open3d is imported lazily.
+"""
+
+from __future__ import annotations
+
+from typing import List, Sequence
+
+import numpy as np
+
+__all__ = [
+    "FPS_BACKENDS",
+    "farthest_point_sample",
+    "farthest_point_sample_naive",
+    "fps_index_chain",
+]
+
+FPS_BACKENDS = ("numpy", "open3d")
+
+#: Sizes of the PointNet++ MSG levels (AG-Pose): 1024 -> 512 -> 256 -> 128 -> 64.
+DEFAULT_NPOINTS = (512, 256, 128, 64)
+
+
+def _as_float64_points(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim not in (2, 3) or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3) or (B, N, 3), got {points.shape}")
+    if points.shape[-2] == 0:
+        raise ValueError("points must hold at least one point")
+    # Round to float32 first so float64 callers get the chain the float32 network input gets.
+    return points.astype(np.float32).astype(np.float64)
+
+
+def _check_npoint(npoint: int) -> int:
+    if int(npoint) != npoint or npoint < 1:
+        raise ValueError(f"npoint must be a positive integer, got {npoint!r}")
+    return int(npoint)
+
+
+def _fps_numpy(points64: np.ndarray, npoint: int) -> np.ndarray:
+    """Batched canonical FPS. points64 (B, N, 3) float64 -> (B, npoint) int64, sorted."""
+    batch, num_points, _ = points64.shape
+    # Separate contiguous coordinate planes: each step then reads three (B, N) arrays.
+    xs, ys, zs = (np.ascontiguousarray(points64[..., k]) for k in range(3))
+    rows = np.arange(batch)
+    min_sq = np.full((batch, num_points), np.inf)
+    selected = np.zeros((batch, npoint), dtype=np.int64)
+    current = np.zeros(batch, dtype=np.int64)
+    for step in range(1, npoint):
+        dx = xs - xs[rows, current][:, None]
+        dy = ys - ys[rows, current][:, None]
+        dz = zs - zs[rows, current][:, None]
+        sq = dx * dx + dy * dy + dz * dz
+        np.minimum(min_sq, sq, out=min_sq)
+        current = np.argmax(min_sq, axis=1)
+        selected[:, step] = current
+    selected.sort(axis=1)
+    return selected
+
+
+def _fps_open3d_single(points64: np.ndarray, npoint: int) -> np.ndarray:
+    """open3d legacy FPS for one cloud (N, 3) float64, mapped onto the canonical definition."""
+    import open3d as o3d  # lazy: about 0.8 s to import and only this backend needs it
+
+    num_points = points64.shape[0]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points64))
+    # open3d returns points, not indices: carry each index in a colour channel (float64, exact).
+    tags = np.zeros((num_points, 3))
+    tags[:, 0] = np.arange(num_points)
+    cloud.colors = o3d.utility.Vector3dVector(tags)
+    down = cloud.farthest_point_down_sample(npoint, start_index=0)
+    picked = np.rint(np.asarray(down.colors)[:, 0]).astype(np.int64)
+    # Once every distinct location is taken, open3d re-selects its last pick and then drops the
+    # duplicate, returning fewer points; the canonical rule picks index 0 instead.
+    missing = npoint - picked.shape[0]
+    if missing > 0:
+        picked = np.concatenate([np.zeros(missing, dtype=np.int64), picked])
+    return picked
+
+
+def farthest_point_sample(points: np.ndarray, npoint: int, backend: str = "numpy") -> np.ndarray:
+    """Canonical farthest point sampling (see the module docstring for the exact definition).
+
+    Args:
+        points: (N, 3) or (B, N, 3) point coordinates, any float dtype (rounded to float32 first).
+        npoint: number of indices to return per cloud (may exceed the number of distinct points,
+            or N: the extra slots are index 0).
+        backend: ``"numpy"`` (default, vectorised over the batch, loops over the ``npoint`` steps)
+            or ``"open3d"`` (legacy ``PointCloud.farthest_point_down_sample``, looped over the
+            batch; identical output in the tests, falls back to NumPy when ``npoint >= N``).
+
+    Returns:
+        (npoint,) or (B, npoint) int64 indices into the N points, sorted ascending.
+    """
+    points64 = _as_float64_points(points)
+    npoint = _check_npoint(npoint)
+    if backend not in FPS_BACKENDS:
+        raise ValueError(f"backend must be one of {FPS_BACKENDS}, got {backend!r}")
+    batched = points64[None] if points64.ndim == 2 else points64
+    num_points = batched.shape[1]
+    if backend == "open3d" and npoint < num_points:
+        out = np.stack([_fps_open3d_single(cloud, npoint) for cloud in batched])
+    else:
+        # open3d returns the whole cloud when npoint == N, which ignores repeats; keep NumPy there.
+        out = _fps_numpy(batched, npoint)
+    return out[0] if points64.ndim == 2 else out
+
+
+def fps_index_chain(
+    points: np.ndarray, npoints: Sequence[int] = DEFAULT_NPOINTS, backend: str = "numpy"
+) -> List[np.ndarray]:
+    """Index chain for the PointNet++ set-abstraction levels.
+
+    Level 0 samples ``npoints[0]`` of the input points; level l samples ``npoints[l]`` of the
+    level l-1 points (taken in their sorted order). So ``chain[l]`` indexes the previous level's
+    points, not the input cloud.
+
+    Args:
+        points: (N, 3) or (B, N, 3) point coordinates (rounded to float32 first).
+        npoints: points per level, default (512, 256, 128, 64).
+        backend: see :func:`farthest_point_sample`.
+
+    Returns:
+        list of int64 arrays with shapes (..., npoints[0]), (..., npoints[1]), ...
+    """
+    level_points = np.asarray(points).astype(np.float32)
+    chain: List[np.ndarray] = []
+    for npoint in npoints:
+        idx = farthest_point_sample(level_points, npoint, backend=backend)
+        chain.append(idx)
+        level_points = np.take_along_axis(level_points, idx[..., None], axis=-2)
+    return chain
+
+
+def farthest_point_sample_naive(points: np.ndarray, npoint: int) -> np.ndarray:
+    """Plain-loop reference twin of :func:`farthest_point_sample` for one cloud.
+
+    Args:
+        points: (N, 3) coordinates (rounded to float32, then Python floats, i.e. float64).
+        npoint: number of indices to return.
+
+    Returns:
+        (npoint,) int64 indices, sorted ascending.
+    """
+    coords = [[float(c) for c in row] for row in _as_float64_points(points).reshape(-1, 3)]
+    npoint = _check_npoint(npoint)
+    min_sq = [float("inf")] * len(coords)
+    current = 0
+    selected = [current]
+    for _ in range(npoint - 1):
+        cx, cy, cz = coords[current]
+        best, best_sq = 0, -1.0
+        for j, (x, y, z) in enumerate(coords):
+            dx, dy, dz = x - cx, y - cy, z - cz
+            sq = dx * dx + dy * dy + dz * dz
+            if sq < min_sq[j]:
+                min_sq[j] = sq
+            if min_sq[j] > best_sq:  # strict: the first maximum wins
+                best, best_sq = j, min_sq[j]
+        current = best
+        selected.append(current)
+    return np.array(sorted(selected), dtype=np.int64)

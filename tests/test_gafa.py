@@ -1,0 +1,281 @@
+"""Tests for mempose.model.gafa (GAFA, AG-Pose spec section 5)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from mempose.model.gafa import (
+    COSINE_EPS,
+    ChannelsLastBatchNorm1d,
+    GAFABlock,
+    GeometricAwareFeatureAggregation,
+    _gather_rows,
+    _knn_indices,
+)
+
+
+def _randomise_bn_stats(module: nn.Module, seed: int) -> None:
+    """Give every BN non-trivial running stats and affine params (eval mode then matters)."""
+    gen = torch.Generator().manual_seed(seed)
+    for bn in module.modules():
+        if isinstance(bn, nn.BatchNorm1d):
+            c = bn.num_features
+            bn.running_mean.copy_(0.3 * torch.randn(c, generator=gen))
+            bn.running_var.copy_(0.5 + torch.rand(c, generator=gen))
+            with torch.no_grad():
+                bn.weight.copy_(1.0 + 0.2 * torch.randn(c, generator=gen))
+                bn.bias.copy_(0.2 * torch.randn(c, generator=gen))
+
+
+def _inputs(batch: int, num_kpts: int, num_points: int, d_model: int, seed: int):
+    """Keypoints near the cloud (as the detector produces them), non-negative features."""
+    gen = torch.Generator().manual_seed(seed)
+    points = 0.05 * torch.randn(batch, num_points, 3, generator=gen)
+    pick = torch.randint(0, num_points, (batch, num_kpts), generator=gen)
+    keypoints = torch.gather(points, 1, pick.unsqueeze(-1).expand(-1, -1, 3))
+    keypoints = keypoints + 0.005 * torch.randn(batch, num_kpts, 3, generator=gen)
+    point_feats = torch.relu(torch.randn(batch, num_points, d_model, generator=gen))
+    kpt_feats = torch.relu(torch.randn(batch, num_kpts, d_model, generator=gen))
+    return kpt_feats, keypoints, point_feats, points
+
+
+# ----------------------------------------------------------------------------- naive twins
+
+
+def naive_knn(query_xyz: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
+    """Plain-loop kNN: sort the Euclidean distances of every query, keep the first k."""
+    batch, num_kpts, _ = query_xyz.shape
+    out = np.zeros((batch, num_kpts, k), dtype=np.int64)
+    for b in range(batch):
+        for m in range(num_kpts):
+            dists = [math.dist(query_xyz[b, m], points[b, n]) for n in range(points.shape[1])]
+            out[b, m] = sorted(range(len(dists)), key=lambda n: dists[n])[:k]
+    return out
+
+
+def _apply_seq_to_vector(seq: nn.Sequential, vec: np.ndarray) -> np.ndarray:
+    """Run an eval-mode Linear/ReLU/BN Sequential on one feature vector, float64."""
+    x = vec.astype(np.float64)
+    for layer in seq:
+        if isinstance(layer, nn.Linear):
+            x = layer.weight.detach().double().numpy() @ x + layer.bias.detach().double().numpy()
+        elif isinstance(layer, nn.ReLU):
+            x = np.maximum(x, 0.0)
+        elif isinstance(layer, ChannelsLastBatchNorm1d):
+            mean = layer.running_mean.double().numpy()
+            var = layer.running_var.double().numpy()
+            x = (x - mean) / np.sqrt(var + layer.eps) * layer.weight.detach().double().numpy() + layer.bias.detach().double().numpy()
+        else:
+            raise TypeError(type(layer))
+    return x
+
+
+def _cos(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a @ b) / (max(np.linalg.norm(a), COSINE_EPS) * max(np.linalg.norm(b), COSINE_EPS))
+
+
+def naive_gafa_block(block: GAFABlock, kpt_feats, keypoints, point_feats, points) -> np.ndarray:
+    """Vector-by-vector reference of one eval-mode GAFA block."""
+    kpt_feats, keypoints, point_feats, points = (t.double().numpy() for t in (kpt_feats, keypoints, point_feats, points))
+    batch, num_kpts, _ = kpt_feats.shape
+    knn = naive_knn(keypoints, points, block.k)
+    out = np.zeros_like(kpt_feats)
+    for b in range(batch):
+        local = []
+        for m in range(num_kpts):
+            query = _apply_seq_to_vector(block.query_mlp, kpt_feats[b, m])
+            nbr_feats = []
+            for n in knn[b, m]:
+                pos = _apply_seq_to_vector(block.nbr_pos_mlp, keypoints[b, m] - points[b, n])
+                nbr_feats.append(_apply_seq_to_vector(block.nbr_feat_mlp, np.concatenate([point_feats[b, n], pos])))
+            logits = np.array([_cos(query, f) / block.tau for f in nbr_feats])
+            weights = np.exp(logits - logits.max())
+            weights /= weights.sum()
+            pooled = sum(w * f for w, f in zip(weights, nbr_feats))
+            local.append(np.maximum(pooled + kpt_feats[b, m], 0.0))
+        global_feat = sum(local) / num_kpts
+        for m in range(num_kpts):
+            pos = _apply_seq_to_vector(block.kpt_abs_pos_mlp, keypoints[b, m])
+            rel = sum(_apply_seq_to_vector(block.kpt_rel_pos_mlp, keypoints[b, m] - keypoints[b, j]) for j in range(num_kpts))
+            pos = pos + rel / num_kpts
+            fused = _apply_seq_to_vector(block.fuse_mlp, np.concatenate([local[m], global_feat, pos]))
+            feat = np.maximum(fused + local[m], 0.0)
+            out[b, m] = np.maximum(feat + _apply_seq_to_vector(block.out_mlp, feat), 0.0)
+    return out
+
+
+# ----------------------------------------------------------------------------- kNN / gather
+
+
+def test_knn_hand_made_cloud():
+    # Ten points on the x axis at 0..9, a small y wobble to rule out ties.
+    xs = torch.arange(10, dtype=torch.float32)
+    points = torch.stack([xs, 0.01 * (xs % 2), torch.zeros(10)], dim=-1).unsqueeze(0)  # (1, 10, 3)
+    queries = torch.tensor([[[2.2, 0.0, 0.0], [7.9, 0.0, 0.0], [-5.0, 0.0, 0.0]]])
+    idx = _knn_indices(queries, points, 3)
+    assert idx.dtype == torch.int64
+    assert idx[0].tolist() == [[2, 3, 1], [8, 7, 9], [0, 1, 2]]
+
+
+def test_knn_parity_with_naive_twin():
+    torch.manual_seed(0)
+    queries = torch.randn(2, 7, 3)
+    points = torch.randn(2, 50, 3)
+    got = _knn_indices(queries, points, 6).numpy()
+    np.testing.assert_array_equal(got, naive_knn(queries.numpy(), points.numpy(), 6))
+
+
+def test_gather_rows_parity_with_loops():
+    torch.manual_seed(1)
+    values = torch.randn(2, 11, 4)
+    idx = torch.randint(0, 11, (2, 3, 5))
+    got = _gather_rows(values, idx)
+    assert got.shape == (2, 3, 5, 4)
+    for b in range(2):
+        for m in range(3):
+            for j in range(5):
+                assert torch.equal(got[b, m, j], values[b, idx[b, m, j]])
+
+
+def test_channels_last_bn_equals_conv1d_bn():
+    torch.manual_seed(2)
+    linear, conv = nn.Linear(6, 5), nn.Conv1d(6, 5, 1)
+    with torch.no_grad():
+        conv.weight.copy_(linear.weight.unsqueeze(-1))
+        conv.bias.copy_(linear.bias)
+    bn_cl, bn_ref = ChannelsLastBatchNorm1d(5), nn.BatchNorm1d(5)
+    x = torch.randn(3, 9, 6)  # (B, M, C_in)
+    for mode in ("train", "eval"):
+        bn_cl.train(mode == "train")
+        bn_ref.train(mode == "train")
+        ours = bn_cl(linear(x))
+        ref = bn_ref(conv(x.transpose(1, 2))).transpose(1, 2)
+        torch.testing.assert_close(ours, ref, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(bn_cl.running_mean, bn_ref.running_mean)
+    assert set(bn_cl.state_dict()) == set(bn_ref.state_dict())
+
+
+# ----------------------------------------------------------------------------- block
+
+
+@pytest.mark.parametrize("tau", [5.0, 0.05])
+def test_block_matches_naive_reference(tau):
+    torch.manual_seed(3)
+    block = GAFABlock(d_model=8, k=3, tau=tau, pos_hidden=4).eval()
+    _randomise_bn_stats(block, seed=3)
+    inputs = _inputs(batch=2, num_kpts=5, num_points=12, d_model=8, seed=3)
+    with torch.no_grad():
+        got = block(*inputs)
+    np.testing.assert_allclose(got.numpy(), naive_gafa_block(block, *inputs), atol=1e-5)
+
+
+def test_block_layout_follows_spec():
+    block = GAFABlock()
+    assert block.k == 16 and block.tau == 5.0
+    widths = lambda seq: [(l.in_features, l.out_features) for l in seq if isinstance(l, nn.Linear)]
+    assert widths(block.query_mlp) == [(256, 256), (256, 256)]
+    assert widths(block.nbr_pos_mlp) == [(3, 64), (64, 256), (256, 256)]
+    assert widths(block.nbr_feat_mlp) == [(512, 256), (256, 256)]
+    assert widths(block.kpt_rel_pos_mlp) == [(3, 64), (64, 256), (256, 256)]
+    assert widths(block.kpt_abs_pos_mlp) == [(3, 64), (64, 256), (256, 256)]
+    assert widths(block.fuse_mlp) == [(768, 256), (256, 256)]
+    assert widths(block.out_mlp) == [(256, 256), (256, 256)]
+    kinds = lambda seq: [type(l).__name__ for l in seq]
+    assert kinds(block.query_mlp) == ["Linear", "ChannelsLastBatchNorm1d", "ReLU", "Linear"]
+    assert kinds(block.fuse_mlp) == ["Linear", "ChannelsLastBatchNorm1d", "ReLU"] * 2
+    gafa = GeometricAwareFeatureAggregation()
+    assert [b.k for b in gafa.blocks] == [16, 32]
+    # Spec section 6.4 counts ~1.95 M trainable parameters for GAFA.
+    assert sum(p.numel() for p in gafa.parameters()) == 1_945_088
+
+
+def test_block_shapes_and_permutation_invariance():
+    torch.manual_seed(4)
+    block = GAFABlock(d_model=16, k=4, pos_hidden=8).eval()
+    _randomise_bn_stats(block, seed=4)
+    kpt_feats, keypoints, point_feats, points = _inputs(2, 6, 30, 16, seed=4)
+    perm = torch.randperm(30)
+    with torch.no_grad():
+        out = block(kpt_feats, keypoints, point_feats, points)
+        out_perm = block(kpt_feats, keypoints, point_feats[:, perm], points[:, perm])
+    assert out.shape == (2, 6, 16)
+    torch.testing.assert_close(out_perm, out, atol=1e-6, rtol=1e-5)
+    assert (out >= 0).all()  # the block ends in a ReLU
+
+
+def test_gafa_chains_blocks_on_same_raw_point_feats():
+    torch.manual_seed(5)
+    gafa = GeometricAwareFeatureAggregation(d_model=16, ks=(3, 5), pos_hidden=8).eval()
+    _randomise_bn_stats(gafa, seed=5)
+    kpt_feats, keypoints, point_feats, points = _inputs(2, 6, 30, 16, seed=5)
+    with torch.no_grad():
+        out = gafa(kpt_feats, keypoints, point_feats, points)
+        first = gafa.blocks[0](kpt_feats, keypoints, point_feats, points)
+        manual = gafa.blocks[1](first, keypoints, point_feats, points)
+    torch.testing.assert_close(out, manual)
+    assert [b.k for b in gafa.blocks] == [3, 5]
+
+
+def test_gradients_reach_every_parameter_and_keypoints():
+    torch.manual_seed(6)
+    gafa = GeometricAwareFeatureAggregation(d_model=16, ks=(3, 5), pos_hidden=8).train()
+    kpt_feats, keypoints, point_feats, points = _inputs(2, 6, 30, 16, seed=6)
+    for t in (kpt_feats, keypoints, point_feats):
+        t.requires_grad_(True)
+    out = gafa(kpt_feats, keypoints, point_feats, points)
+    (out * torch.randn_like(out)).sum().backward()
+    for name, param in gafa.named_parameters():
+        assert param.grad is not None, name
+        assert torch.isfinite(param.grad).all(), name
+        assert param.grad.abs().sum() > 0, name
+    # Nothing is detached inside: detaching the keypoints is the caller's job.
+    for t in (kpt_feats, keypoints, point_feats):
+        assert t.grad is not None and t.grad.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------- ONNX
+
+
+def _export_and_check(module: nn.Module, inputs, path) -> None:
+    names = ["kpt_feats", "keypoints", "point_feats", "points"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            tuple(inputs),
+            str(path),
+            dynamo=False,
+            opset_version=17,
+            input_names=names,
+            output_names=["out_feats"],
+            dynamic_axes={name: {0: "batch"} for name in (*names, "out_feats")},
+        )
+    ort = pytest.importorskip("onnxruntime")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for batch in (1, 2):
+        sliced = [t[:batch] for t in inputs]
+        with torch.no_grad():
+            ref = module(*sliced).numpy()
+        (got,) = session.run(None, {n: t.numpy() for n, t in zip(names, sliced)})
+        assert got.shape == ref.shape == (batch, 96, 256)
+        np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+def test_gafa_block_onnx_parity(tmp_path):
+    torch.manual_seed(7)
+    block = GAFABlock().eval()
+    _randomise_bn_stats(block, seed=7)
+    _export_and_check(block, _inputs(2, 96, 1024, 256, seed=7), tmp_path / "gafa_block.onnx")
+
+
+def test_gafa_onnx_parity(tmp_path):
+    torch.manual_seed(8)
+    gafa = GeometricAwareFeatureAggregation().eval()
+    _randomise_bn_stats(gafa, seed=8)
+    _export_and_check(gafa, _inputs(2, 96, 1024, 256, seed=8), tmp_path / "gafa.onnx")
