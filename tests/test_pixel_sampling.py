@@ -211,3 +211,22 @@ def test_onnx_export_parity(grid_hw):
         assert got.shape == (batch, 1024, 384)
         np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
         np.testing.assert_allclose(got, upsample_then_gather(grid, grid_hw, choose).numpy(), atol=1e-4, rtol=0)
+
+
+def test_corner_aligned_grid_matches_grid_sample_align_corners():
+    # A stride-8 CNN grid: cell k is centred on pixel 8k, so pixel (r, c) reads grid (r/8, c/8).
+    torch.manual_seed(11)
+    grid = torch.randn(2, 5, 28, 28)
+    tokens = grid.flatten(2).transpose(1, 2)
+    choose = torch.cat([torch.tensor([[0, 223, 224 * 223, 224 * 224 - 1, 8 * 224 + 16]] * 2),
+                        torch.randint(0, 224 * 224, (2, 60))], dim=1)
+    sampler = GridPixelSampler((28, 28), 224, cell_stride=8)
+    got = sampler(tokens, choose)
+    rows, cols = (choose // 224).double(), (choose % 224).double()
+    # grid_sample with align_corners=True maps -1..1 onto cell centres 0..27; border clamps beyond.
+    xy = torch.stack([2 * (cols / 8) / 27 - 1, 2 * (rows / 8) / 27 - 1], dim=-1).unsqueeze(1)
+    ref = torch.nn.functional.grid_sample(grid.double(), xy, mode="bilinear", padding_mode="border",
+                                          align_corners=True)[:, :, 0].transpose(1, 2)
+    assert torch.allclose(got.double(), ref, atol=1e-5)
+    # Pixel (8, 16) sits exactly on cell (1, 2).
+    assert torch.allclose(got[:, 4], grid[:, :, 1, 2], atol=1e-6)

@@ -51,7 +51,8 @@ class ImageBranch(nn.Module):
         else:
             self.backbone = SmallCNN(out_channels=out_channels, widths=config.small_cnn_widths)
             grid_hw = self.backbone.grid_size((self.image_size, self.image_size))
-            self.sampler = GridPixelSampler(grid_hw, self.image_size)
+            # SmallCNN's cells are centred on pixels k * stride (corner geometry), not half-pixel.
+            self.sampler = GridPixelSampler(grid_hw, self.image_size, cell_stride=self.backbone.stride)
             self.project = None
 
     @property

@@ -38,8 +38,13 @@ def _pair(size: int | tuple[int, int]) -> tuple[int, int]:
     return int(height), int(width)
 
 
-def _axis_taps(src_len: int, dst_len: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _axis_taps(src_len: int, dst_len: int, cell_stride: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """1-D bilinear taps of dst_len outputs over src_len inputs.
+
+    ``cell_stride=None``: half-pixel geometry (align_corners=False upsampling, cell k covers pixels
+    [k*s, (k+1)*s) and is centred at k*s + (s-1)/2; a ViT patch grid). ``cell_stride=s``: corner
+    geometry, cell k centred on pixel k*s (a CNN of stride-2 3x3 convs with padding 1), so pixel r
+    reads grid coordinate r / s.
 
     Returns (lower, upper) int64 source indices and their float64 weights (w_lower, w_upper),
     each (dst_len,).
@@ -47,7 +52,10 @@ def _axis_taps(src_len: int, dst_len: int) -> tuple[Tensor, Tensor, Tensor, Tens
     # Exact arithmetic in float64: PyTorch's float32 kernel rounds the source coordinate itself, so
     # it differs from this by about one float32 ulp of the coordinate (~1e-6 relative at 16 -> 224).
     dst = torch.arange(dst_len, dtype=torch.float64)
-    src = ((dst + 0.5) * (src_len / dst_len) - 0.5).clamp(min=0.0)
+    if cell_stride is None:
+        src = ((dst + 0.5) * (src_len / dst_len) - 0.5).clamp(min=0.0)
+    else:
+        src = (dst / cell_stride).clamp(min=0.0)
     lower = src.floor().to(torch.int64).clamp(max=src_len - 1)
     upper = (lower + 1).clamp(max=src_len - 1)
     w_upper = src - lower.to(torch.float64)
@@ -55,13 +63,15 @@ def _axis_taps(src_len: int, dst_len: int) -> tuple[Tensor, Tensor, Tensor, Tens
 
 
 @lru_cache(maxsize=16)
-def _cached_table(grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
+def _cached_table(
+    grid_hw: tuple[int, int], image_hw: tuple[int, int], cell_stride: int | None = None
+) -> tuple[Tensor, Tensor]:
     grid_h, grid_w = grid_hw
     image_h, image_w = image_hw
     if min(grid_h, grid_w, image_h, image_w) < 1:
         raise ValueError(f"sizes must be positive, got grid {grid_hw} and image {image_hw}")
-    row_lo, row_hi, row_w_lo, row_w_hi = _axis_taps(grid_h, image_h)  # each (image_h,)
-    col_lo, col_hi, col_w_lo, col_w_hi = _axis_taps(grid_w, image_w)  # each (image_w,)
+    row_lo, row_hi, row_w_lo, row_w_hi = _axis_taps(grid_h, image_h, cell_stride)  # each (image_h,)
+    col_lo, col_hi, col_w_lo, col_w_hi = _axis_taps(grid_w, image_w, cell_stride)  # each (image_w,)
     # Tap order: (row_lo, col_lo), (row_lo, col_hi), (row_hi, col_lo), (row_hi, col_hi).
     rows = torch.stack((row_lo, row_lo, row_hi, row_hi), dim=-1)[:, None, :]  # (image_h, 1, 4)
     cols = torch.stack((col_lo, col_hi, col_lo, col_hi), dim=-1)[None, :, :]  # (1, image_w, 4)
@@ -73,20 +83,21 @@ def _cached_table(grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> tuple[
 
 
 def bilinear_tap_table(
-    grid_hw: tuple[int, int], image_size: int | tuple[int, int] = 224
+    grid_hw: tuple[int, int], image_size: int | tuple[int, int] = 224, cell_stride: int | None = None
 ) -> tuple[Tensor, Tensor]:
     """Bilinear taps of every image pixel into a (h, w) grid.
 
     Args:
         grid_hw: (h, w) of the coarse grid.
         image_size: side of the square image (or (image_h, image_w)).
+        cell_stride: None for half-pixel grids (default), s for corner-aligned grids (see _axis_taps).
 
     Returns:
         tap_idx: (image_h * image_w, 4) int64 row-major grid-cell indices, indexed by flat pixel.
         tap_weight: (image_h * image_w, 4) float64 weights; each row sums to 1.
         Fresh CPU tensors (safe to modify).
     """
-    tap_idx, tap_weight = _cached_table(_pair(grid_hw), _pair(image_size))
+    tap_idx, tap_weight = _cached_table(_pair(grid_hw), _pair(image_size), cell_stride)
     return tap_idx.clone(), tap_weight.clone()
 
 
@@ -162,11 +173,17 @@ class GridPixelSampler(nn.Module):
     forward(grid_feats (B, h*w, C), choose_idx (B, N) int64) -> (B, N, C).
     """
 
-    def __init__(self, grid_hw: tuple[int, int] = (16, 16), image_size: int | tuple[int, int] = 224) -> None:
+    def __init__(
+        self,
+        grid_hw: tuple[int, int] = (16, 16),
+        image_size: int | tuple[int, int] = 224,
+        cell_stride: int | None = None,
+    ) -> None:
         super().__init__()
         self.grid_hw = _pair(grid_hw)
         self.image_hw = _pair(image_size)
-        tap_idx, tap_weight = bilinear_tap_table(self.grid_hw, self.image_hw)
+        self.cell_stride = cell_stride
+        tap_idx, tap_weight = bilinear_tap_table(self.grid_hw, self.image_hw, cell_stride)
         self.register_buffer("tap_idx", tap_idx, persistent=False)
         self.register_buffer("tap_weight", tap_weight.to(torch.float32), persistent=False)
 
@@ -175,4 +192,4 @@ class GridPixelSampler(nn.Module):
         return _gather_taps(grid_feats, self.tap_idx, self.tap_weight, choose_idx)
 
     def extra_repr(self) -> str:
-        return f"grid_hw={self.grid_hw}, image_size={self.image_hw}"
+        return f"grid_hw={self.grid_hw}, image_size={self.image_hw}, cell_stride={self.cell_stride}"
