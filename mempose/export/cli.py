@@ -1,0 +1,44 @@
+"""``mempose-export ckpt.pt [-o DIR] [--opset N] [--no-verify]``.
+
+Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
+says so), 2 usage error or unreadable checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from mempose.model.checkpoint import CheckpointError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mempose-export",
+        description="Export a MemPose checkpoint to three ONNX graphs, a NumPy memory bank and a manifest.",
+    )
+    parser.add_argument("checkpoint", help="ckpt.pt written by mempose-init or mempose-train")
+    parser.add_argument("-o", "--out", default=None, help="model directory (default: next to the checkpoint)")
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
+    parser.add_argument("--verify-frames", type=int, default=3, help="frames per memory mode in the check")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from mempose.export.exporter import ExportError, export_model
+
+    try:
+        export_model(args.checkpoint, args.out, opset=args.opset, verify=not args.no_verify,
+                     verify_frames=args.verify_frames)
+    except CheckpointError as exc:
+        print(f"mempose-export: {exc}", file=sys.stderr)
+        return 2
+    except ExportError as exc:
+        print(f"mempose-export: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,318 @@
+"""``ckpt.pt`` -> model directory: three ONNX graphs, the NumPy memory bank and the manifest, verified.
+
+The export traces the three seams of :class:`MemPose` with the legacy (TorchScript) exporter, checks
+every graph with ``onnx.checker`` and for custom ops, writes the memory buffers as ``memory_bank.npz``,
+writes ``manifest.json`` with the sha256 of every file, and then verifies the exported directory: the
+onnxruntime pipeline (:class:`mempose.runtime.session.PoseSession`, the same code ``mempose-run`` uses)
+against torch ``forward`` on random valid inputs, in frozen and in updating memory mode, frame after
+frame, including the memory state. The directory is assembled in a temporary sibling and moved into
+place at the end, so an interrupted export never leaves a half-written model under the final name.
+"""
+from __future__ import annotations
+
+import copy
+import datetime
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import onnx
+import torch
+
+import mempose
+from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
+from mempose.memory_bank import MemoryBank
+from mempose.model.network import MemPose
+from mempose.runtime.fps import fps_index_chain
+from mempose.runtime.manifest import (
+    BANK_NAME,
+    CAMERA_INTRINSICS,
+    MANIFEST_FORMAT,
+    MANIFEST_VERSION,
+    REAL275_INTRINSICS,
+    RGB_MEAN,
+    RGB_STD,
+    write_manifest,
+)
+from mempose.runtime.session import PoseSession
+
+DEFAULT_OPSET = 17
+VERIFY_TOLERANCE = 1e-4
+STANDARD_DOMAINS = ("", "ai.onnx")
+POSE_OUTPUTS = ("rotation", "translation", "size", "kpt_nocs")
+
+
+class ExportError(RuntimeError):
+    """The export could not produce a valid model directory."""
+
+
+@dataclass
+class ExportReport:
+    out_dir: Path
+    seconds: float
+    file_bytes: dict[str, int]
+    max_diffs: dict[str, float] = field(default_factory=dict)
+    verified: bool | None = None  # None: verification skipped
+
+
+def default_out_dir(checkpoint: str | os.PathLike) -> Path:
+    """Next to the checkpoint, named after it: ``runs/tiny.pt`` -> ``runs/tiny``."""
+    path = Path(checkpoint)
+    return path.with_name(path.stem)
+
+
+def random_valid_inputs(model: MemPose, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Object-like inputs: a ~10 cm cloud 0.5-1 m away, pixels inside the crop.
+
+    As in real data, points are sampled with replacement from the object's pixels, so a repeated
+    point repeats its pixel too (identical features; ties in the network's kNN are then harmless).
+    """
+    cfg = model.config
+    n = cfg.num_points
+    extent = rng.uniform(0.02, 0.08, size=(batch, 1, 3))
+    centre = rng.uniform([-0.2, -0.2, 0.5], [0.2, 0.2, 1.0], size=(batch, 1, 3))
+    unique_points = rng.normal(size=(batch, n // 2, 3)) * extent + centre
+    unique_pixels = rng.integers(0, cfg.image_size**2, size=(batch, n // 2))
+    pick = rng.integers(0, n // 2, size=(batch, n))
+    return {
+        "rgb": rng.normal(size=(batch, 3, cfg.image_size, cfg.image_size)).astype(np.float32),
+        "points": np.take_along_axis(unique_points, pick[..., None], axis=1).astype(np.float32),
+        "choose_idx": np.take_along_axis(unique_pixels, pick, axis=1).astype(np.int64),
+        "category": rng.integers(0, cfg.num_categories, size=batch).astype(np.int64),
+    }
+
+
+def _export_graph(module: torch.nn.Module, args: tuple, path: Path, specs, opset: int) -> None:
+    inputs, outputs = specs
+    names_in = [t.name for t in inputs]
+    names_out = [t.name for t in outputs]
+    dynamic = {name: {0: "batch"} for name in names_in + names_out}
+    # The legacy exporter restores the wrapper's train/eval flag on every submodule afterwards; a fresh
+    # wrapper is in training mode and would switch the model (and its memory) to updating.
+    module.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer notes
+        torch.onnx.export(module, args, str(path), dynamo=False, opset_version=opset, input_names=names_in,
+                          output_names=names_out, dynamic_axes=dynamic, do_constant_folding=True)
+    graph = onnx.load(str(path))
+    onnx.checker.check_model(graph, full_check=True)
+    custom = sorted({node.op_type for node in graph.graph.node if node.domain not in STANDARD_DOMAINS})
+    if custom:
+        raise ExportError(f"{path.name}: custom ops in the graph: {custom}")
+    got_in = [i.name for i in graph.graph.input]
+    if got_in != names_in:
+        raise ExportError(f"{path.name}: graph inputs {got_in} differ from the expected {names_in}")
+
+
+def export_graphs(model: MemPose, out_dir: Path, opset: int = DEFAULT_OPSET) -> dict[str, str]:
+    """Trace the three seams into ``out_dir``; returns graph name -> file name."""
+    model = model.eval()
+    specs = graph_specs(model)
+    rng = np.random.default_rng(0)
+    sample = random_valid_inputs(model, 2, rng)
+    fps = [torch.from_numpy(c) for c in fps_index_chain(sample["points"], model.config.sa_npoints)]
+    rgb, points = torch.from_numpy(sample["rgb"]), torch.from_numpy(sample["points"])
+    choose, category = torch.from_numpy(sample["choose_idx"]), torch.from_numpy(sample["category"])
+    with torch.no_grad():
+        enc = model.encode(rgb, points, choose, fps_idx=fps)
+    files = {"encoder": "encoder.onnx", "memory_read": "memory_read.onnx", "pose_head": "pose_head.onnx"}
+    # Not under no_grad: eval-mode nn.MultiheadAttention would take its fused fast path, which has
+    # no ONNX symbolic; with grad enabled it traces as ordinary matmuls and softmax.
+    _export_graph(EncoderGraph(model), (rgb, points, choose, *fps), out_dir / files["encoder"],
+                  specs["encoder"], opset)
+    if model.memory is not None:
+        rows = torch.randn(2, model.memory.length, model.memory.entry_dim)
+        _export_graph(MemoryReadGraph(model), (enc.global_feats, rows), out_dir / files["memory_read"],
+                      specs["memory_read"], opset)
+    else:
+        _write_identity_read(out_dir / files["memory_read"], specs["memory_read"], opset)
+    _export_graph(PoseHeadGraph(model), (enc.global_feats, enc.keypoints, category, enc.centroid),
+                  out_dir / files["pose_head"], specs["pose_head"], opset)
+    return files
+
+
+def _write_identity_read(path: Path, specs, opset: int) -> None:
+    """Without memory (length 0) the read is the identity on F_global; kept so the layout is uniform."""
+    from onnx import TensorProto, helper
+
+    inputs, outputs = specs
+
+    def value_info(spec):
+        dims = [d if isinstance(d, int) else "batch" for d in spec.shape]
+        return helper.make_tensor_value_info(spec.name, TensorProto.FLOAT, dims)
+
+    node = helper.make_node("Identity", ["global_feats"], ["aug_feats"])
+    graph = helper.make_graph([node], "memory_read_identity", [value_info(s) for s in inputs],
+                              [value_info(s) for s in outputs])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
+def export_bank(model: MemPose, path: Path) -> MemoryBank:
+    """The checkpoint's memory buffers as ``memory_bank.npz`` (the model must have memory)."""
+    mem = model.memory
+    bank = MemoryBank(
+        bank=mem.bank.detach().cpu().numpy().astype(np.float32),
+        fill=mem.fill.detach().cpu().numpy().astype(np.int64),
+        fifo_ptr=mem.fifo_ptr.detach().cpu().numpy().astype(np.int64),
+        strategy=mem.strategy,
+        gumbel_scale=mem.gumbel_scale,
+        topk=mem.topk,
+        categories=list(model.config.categories),
+    )
+    bank.save(path)
+    return bank
+
+
+def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int) -> dict:
+    cfg = model.config
+    specs = graph_specs(model)
+    mem = model.memory
+    return {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "source_checkpoint": checkpoint.name,
+        "config": cfg.to_dict(),
+        "categories": list(cfg.categories),
+        "preprocessing": {
+            "image_size": cfg.image_size,
+            "num_points": cfg.num_points,
+            "rgb_mean": list(RGB_MEAN),
+            "rgb_std": list(RGB_STD),
+            "rgb_order": "RGB, /255, then (x - mean) / std",
+            "crop_rule": "agpose_square_bbox",
+            "crop_rule_doc": "side = (floor(max(h, w) / 40) + 1) * 40 capped at 440, centred on the bbox "
+                             "centre and shifted inside the image, resized to image_size (bilinear)",
+            "depth_unit": "millimetre (uint16)",
+            "default_intrinsics": dict(REAL275_INTRINSICS),
+            "camera_intrinsics": dict(CAMERA_INTRINSICS),
+            "fps_npoints": list(cfg.sa_npoints),
+            "min_valid_points": 16,
+        },
+        "graphs": {
+            name: {"file": files[name], "inputs": [t.to_dict() for t in specs[name][0]],
+                   "outputs": [t.to_dict() for t in specs[name][1]]}
+            for name in ("encoder", "memory_read", "pose_head")
+        },
+        "memory": {
+            "file": BANK_NAME if mem is not None else None,
+            "enabled": mem is not None,
+            "length": mem.length if mem is not None else 0,
+            "dim": mem.entry_dim if mem is not None else cfg.feat_dim,
+            "strategy": mem.strategy if mem is not None else None,
+            "gumbel_scale": mem.gumbel_scale if mem is not None else None,
+            "topk": mem.topk if mem is not None else None,
+            "default_mode": "frozen",
+        },
+        "opset": opset,
+        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
+        "files": [*files.values(), *([BANK_NAME] if mem is not None else [])],
+        "verification": None,
+    }
+
+
+def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2, seed: int = 0,
+                  log: Callable[[str], None] = print) -> dict[str, float]:
+    """Largest |onnxruntime - torch| per output (and for the bank), frozen and updating memory.
+
+    Runs ``frames`` batches of random valid inputs through both pipelines with the same memory noise.
+    """
+    diffs: dict[str, float] = {}
+    for mode in ("frozen", "update"):
+        torch_model = copy.deepcopy(model).eval()
+        torch_model.set_inference_memory(mode)
+        session = PoseSession(out_dir, memory_mode=mode)
+        rng = np.random.default_rng(seed)
+        for _ in range(frames):
+            inputs = random_valid_inputs(model, batch, rng)
+            noise = None
+            if torch_model.memory is not None:
+                noise = rng.random((batch, torch_model.memory.length), dtype=np.float32)
+            fps = fps_index_chain(inputs["points"], model.config.sa_npoints)
+            with torch.no_grad():
+                ref = torch_model(*(torch.from_numpy(inputs[k]) for k in ("rgb", "points", "choose_idx", "category")),
+                                  fps_idx=[torch.from_numpy(f) for f in fps],
+                                  noise=None if noise is None else torch.from_numpy(noise))
+            got = session.predict(inputs["rgb"], inputs["points"], inputs["choose_idx"], inputs["category"],
+                                  fps_idx=fps, noise=noise)
+            for key in POSE_OUTPUTS:
+                diff = float(np.abs(getattr(got, key) - ref[key].numpy()).max())
+                diffs[f"{mode}/{key}"] = max(diffs.get(f"{mode}/{key}", 0.0), diff)
+            if torch_model.memory is not None:
+                state = session.bank.state()
+                bank_diff = float(np.abs(state["bank"] - torch_model.memory.bank.numpy()).max())
+                diffs[f"{mode}/memory_bank"] = max(diffs.get(f"{mode}/memory_bank", 0.0), bank_diff)
+                if not np.array_equal(state["fill"], torch_model.memory.fill.numpy()):
+                    diffs[f"{mode}/memory_fill"] = float("inf")
+    if model.memory is not None:  # the read graph on warm random rows (an empty bank would skip it)
+        session = PoseSession(out_dir)
+        rng = np.random.default_rng(seed + 1)
+        glob = rng.normal(size=(batch, model.config.num_keypoints, model.config.feat_dim)).astype(np.float32)
+        rows = rng.normal(size=(batch, model.memory.length, model.memory.entry_dim)).astype(np.float32)
+        (got,) = session.sessions["memory_read"].run(None, {"global_feats": glob, "memory_rows": rows})
+        with torch.no_grad():
+            ref = model.read_memory(torch.from_numpy(glob), torch.from_numpy(rows)).numpy()
+        diffs["memory_read/aug_feats"] = float(np.abs(got - ref).max())
+    for key, value in diffs.items():
+        log(f"  max |onnx - torch| {key:28s} {value:.3e}")
+    return diffs
+
+
+def export_model(
+    checkpoint: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
+    opset: int = DEFAULT_OPSET,
+    verify: bool = True,
+    verify_frames: int = 3,
+    log: Callable[[str], None] = print,
+) -> ExportReport:
+    """Export ``checkpoint`` to ``out_dir`` (default :func:`default_out_dir`) and verify it.
+
+    Raises :class:`ExportError` when a graph is invalid or, with ``verify``, when any difference
+    exceeds 1e-4; the directory is still written then (its manifest records the failed check).
+    """
+    start = time.perf_counter()
+    checkpoint = Path(checkpoint)
+    model = MemPose.from_checkpoint(checkpoint)
+    target = Path(out_dir) if out_dir is not None else default_out_dir(checkpoint)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        log(f"exporting {checkpoint} (preset {model.config.preset}) to {target}")
+        files = export_graphs(model, staging, opset)
+        if model.memory is not None:
+            export_bank(model, staging / BANK_NAME)
+        data = manifest_data(model, files, checkpoint, opset)
+        write_manifest(staging, data)
+        diffs: dict[str, float] = {}
+        verified = None
+        if verify:
+            log("verifying onnxruntime + NumPy bank against torch (frozen and updating memory):")
+            diffs = verify_export(model, staging, frames=verify_frames, log=log)
+            verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
+            data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs}
+            write_manifest(staging, data)
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    sizes = {name: (target / name).stat().st_size for name in [*data["files"], "manifest.json"]}
+    report = ExportReport(target, time.perf_counter() - start, sizes, diffs, verified)
+    for name, size in sizes.items():
+        log(f"  {name:18s} {size / 1e6:9.3f} MB")
+    log(f"export took {report.seconds:.1f} s")
+    if verified is False:
+        worst = max(diffs, key=diffs.get)
+        raise ExportError(f"verification failed: {worst} differs by {diffs[worst]:.3e} > {VERIFY_TOLERANCE:g} "
+                          f"(the model directory {target} was written; its manifest records the failure)")
+    return report

@@ -1,0 +1,189 @@
+"""The three exported graphs plus the NumPy memory bank, run with onnxruntime (no torch).
+
+``PoseSession(model_dir)`` validates the directory against its manifest, opens one onnxruntime session
+per graph and loads ``memory_bank.npz``. ``predict`` runs one batch of objects (already preprocessed:
+crop, points, chosen pixels) exactly as ``MemPose.forward`` does in eval mode::
+
+    FPS chain (NumPy) -> encoder.onnx -> memory: update (updating mode) then rows -> memory_read.onnx
+    -> pose_head.onnx
+
+Objects whose category buffer is not yet full skip the read (F_aug = F_global), as in torch.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from mempose.memory_bank import MemoryBank, MemoryBankError
+from mempose.runtime.fps import fps_index_chain
+from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
+
+STAGES = ("fps", "encoder", "memory_update", "memory_read", "pose_head")
+
+
+@dataclass
+class PoseBatch:
+    """Poses of a batch of B objects, camera frame, metres (column-vector rotation)."""
+
+    rotation: np.ndarray  # (B, 3, 3)
+    translation: np.ndarray  # (B, 3)
+    size: np.ndarray  # (B, 3) metric box extents
+    kpt_nocs: np.ndarray  # (B, M, 3)
+    keypoints: np.ndarray  # (B, M, 3) camera frame
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def make_session_options(threads: int | None) -> ort.SessionOptions:
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    # Sessions run one after another: spinning worker threads would only steal the next one's cores.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
+
+
+class PoseSession:
+    """Run an exported MemPose model directory on CPU.
+
+    Args:
+        model_dir: directory written by ``mempose-export``.
+        memory_mode: ``frozen`` (paper default: the bank never changes) or ``update`` (update before
+            read, as in training).
+        threads: intra-op threads per session (None: onnxruntime's default).
+        check_hashes: verify every file's sha256 against the manifest (on by default).
+        seed: seed of the noise generator used by the memory update when no noise is passed.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | os.PathLike,
+        memory_mode: str = "frozen",
+        threads: int | None = None,
+        check_hashes: bool = True,
+        seed: int | None = 0,
+    ) -> None:
+        if memory_mode not in ("frozen", "update"):
+            raise ValueError(f"memory_mode must be 'frozen' or 'update', got {memory_mode!r}")
+        self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
+        self.model_dir = Path(model_dir)
+        self.memory_mode = memory_mode
+        options = make_session_options(threads)
+        self.sessions: dict[str, ort.InferenceSession] = {}
+        for name in GRAPH_NAMES:
+            path = self.manifest.path(self.manifest.graph(name).file)
+            try:
+                self.sessions[name] = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            except Exception as exc:  # onnxruntime raises its own exception types
+                raise ManifestError(f"{path}: onnxruntime cannot load the graph ({type(exc).__name__}: {exc})") from exc
+            self._check_io(name)
+        memory = self.manifest.memory
+        self.uses_memory = bool(memory["enabled"])
+        self.bank: MemoryBank | None = None
+        if self.uses_memory:
+            bank_path = self.manifest.path(memory["file"])
+            shape = (len(self.manifest.categories), int(memory["length"]), int(memory["dim"]))
+            try:
+                self.bank = MemoryBank.load(bank_path, expected_shape=shape,
+                                            expected_categories=self.manifest.categories)
+            except MemoryBankError as exc:
+                raise ManifestError(str(exc)) from exc
+        self.rng = np.random.default_rng(seed)
+        prep = self.manifest.preprocessing
+        self.num_points = int(prep["num_points"])
+        self.image_size = int(prep["image_size"])
+        self.fps_npoints = tuple(int(n) for n in prep["fps_npoints"])
+        self.categories = self.manifest.categories
+
+    def _check_io(self, name: str) -> None:
+        spec = self.manifest.graph(name)
+        session = self.sessions[name]
+        got_in = [i.name for i in session.get_inputs()]
+        got_out = [o.name for o in session.get_outputs()]
+        want_in = [t.name for t in spec.inputs]
+        want_out = [t.name for t in spec.outputs]
+        if got_in != want_in or got_out != want_out:
+            raise ManifestError(
+                f"{self.manifest.path(spec.file)}: graph inputs/outputs {got_in} -> {got_out} do not match "
+                f"the manifest's {want_in} -> {want_out}"
+            )
+
+    def category_index(self, name: str) -> int:
+        try:
+            return self.categories.index(name)
+        except ValueError:
+            raise ValueError(f"unknown category {name!r}; this model knows {self.categories}") from None
+
+    def predict(
+        self,
+        rgb: np.ndarray,
+        points: np.ndarray,
+        choose_idx: np.ndarray,
+        category: np.ndarray,
+        fps_idx: list[np.ndarray] | None = None,
+        noise: np.ndarray | None = None,
+    ) -> PoseBatch:
+        """Poses for B objects.
+
+        Args:
+            rgb: (B, 3, S, S) float32 ImageNet-normalised crops. points: (B, N, 3) float32 camera frame.
+            choose_idx: (B, N) int64. category: (B,) int64 indices into ``categories``.
+            fps_idx: the FPS chain of ``points``; computed here when None.
+            noise: (B, L) float32 uniforms for the memory update (updating mode); drawn when None.
+        """
+        timing: dict[str, float] = {}
+        rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        choose_idx = np.ascontiguousarray(choose_idx, dtype=np.int64)
+        category = np.ascontiguousarray(category, dtype=np.int64).reshape(-1)
+        if np.any(category < 0) or np.any(category >= len(self.categories)):
+            raise ValueError(f"category index outside [0, {len(self.categories)})")
+
+        start = time.perf_counter()
+        if fps_idx is None:
+            fps_idx = fps_index_chain(points, self.fps_npoints)
+        timing["fps"] = (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        feeds = {"rgb": rgb, "points": points, "choose_idx": choose_idx}
+        for level, idx in enumerate(fps_idx):
+            feeds[f"fps_idx{level}"] = np.ascontiguousarray(idx, dtype=np.int64)
+        encoder = self.sessions["encoder"]
+        names = [o.name for o in encoder.get_outputs()]
+        encoded = dict(zip(names, encoder.run(None, feeds)))
+        global_feats, keypoints, centroid = encoded["global_feats"], encoded["keypoints"], encoded["centroid"]
+        timing["encoder"] = (time.perf_counter() - start) * 1e3
+
+        aug_feats = global_feats
+        start = time.perf_counter()
+        if self.bank is not None and self.memory_mode == "update":
+            if noise is None:
+                noise = self.rng.random((len(category), self.bank.length), dtype=np.float32)
+            self.bank.update(category, encoded["mem_entry"], noise)
+        timing["memory_update"] = (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        if self.bank is not None:
+            warm = self.bank.warm()[category]
+            if warm.any():
+                rows = self.bank.rows(category[warm])
+                (read,) = self.sessions["memory_read"].run(
+                    None, {"global_feats": np.ascontiguousarray(global_feats[warm]), "memory_rows": rows}
+                )
+                aug_feats = global_feats.copy()
+                aug_feats[warm] = read
+        timing["memory_read"] = (time.perf_counter() - start) * 1e3
+
+        start = time.perf_counter()
+        rotation, translation, size, kpt_nocs = self.sessions["pose_head"].run(
+            None, {"aug_feats": aug_feats, "keypoints": keypoints, "category": category, "centroid": centroid}
+        )
+        timing["pose_head"] = (time.perf_counter() - start) * 1e3
+        return PoseBatch(rotation, translation, size, kpt_nocs, keypoints + centroid[:, None, :], timing)
