@@ -285,6 +285,9 @@ def export_model(
     target = Path(out_dir) if out_dir is not None else default_out_dir(checkpoint)
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes it private; the model dir is a normal folder
     try:
         log(f"exporting {checkpoint} (preset {model.config.preset}) to {target}")
         files = export_graphs(model, staging, opset)
