@@ -378,3 +378,19 @@ def test_mempose_loss_weights_and_terms():
     del target["point_mask"]
     _, terms_nomask = criterion(pred, target)
     assert terms_nomask["rec"].item() == pytest.approx(reconstruction_loss(pred["recon"], target["points"]).item())
+
+
+def test_nearest_dist_matches_full_matrix_min_in_value_and_gradient():
+    from mempose.model.losses import _nearest_dist, _pairwise_dist
+
+    torch.manual_seed(0)
+    query = torch.randn(2, 40, 3, dtype=torch.float64, requires_grad=True)
+    ref = torch.randn(2, 50, 3, dtype=torch.float64, requires_grad=True)
+    valid = torch.rand(2, 50) > 0.3
+    fast = _nearest_dist(query, ref, valid)
+    slow = _pairwise_dist(query, ref).masked_fill(~valid.unsqueeze(1), float("inf")).min(dim=2).values
+    assert torch.allclose(fast, slow, atol=1e-12)
+    g_fast = torch.autograd.grad(fast.sum(), (query, ref))
+    g_slow = torch.autograd.grad(slow.sum(), (query, ref))
+    for a, b in zip(g_fast, g_slow):
+        assert torch.allclose(a, b, atol=1e-12)

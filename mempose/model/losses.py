@@ -37,6 +37,23 @@ def _pairwise_dist(points_a: torch.Tensor, points_b: torch.Tensor) -> torch.Tens
     return torch.linalg.vector_norm(points_a.unsqueeze(2) - points_b.unsqueeze(1), dim=-1)
 
 
+def _nearest_dist(query: torch.Tensor, ref: torch.Tensor, ref_valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Distance from each query point to its nearest (valid) reference point: (B, P, 3), (B, Q, 3) -> (B, P).
+
+    Same value and gradient as ``_pairwise_dist(query, ref).min(-1)`` (a min passes its gradient to
+    the arg-min pair only), but the (B, P, Q) matrix is built without autograd and only the chosen
+    pairs are differentiated: the reconstruction Chamfer (960 x 1024 pairs) was the largest single cost
+    of a training step. Rows whose sample has no valid reference return an arbitrary finite distance.
+    """
+    with torch.no_grad():
+        sq = (query.unsqueeze(2) - ref.unsqueeze(1)).square().sum(-1)  # (B, P, Q), explicit differences
+        if ref_valid is not None:
+            sq = sq.masked_fill(~ref_valid.unsqueeze(1), float("inf"))
+        nearest = sq.argmin(dim=2)  # (B, P)
+    chosen = torch.gather(ref, 1, nearest.unsqueeze(-1).expand(-1, -1, ref.shape[-1]))
+    return torch.linalg.vector_norm(query - chosen, dim=-1)
+
+
 def pose_loss(
     pred_R: torch.Tensor,
     pred_t: torch.Tensor,
@@ -104,14 +121,12 @@ def object_chamfer_loss(
     Returns:
         Scalar tensor (mean over keypoints and batch).
     """
-    dist = _pairwise_dist(keypoints, points)  # (B, M, N)
+    candidate = None
     if point_mask is not None:
         inlier = point_mask > 0.5 if point_mask.is_floating_point() else point_mask.bool()
         has_inlier = inlier.any(dim=1, keepdim=True)  # (B, 1)
-        candidate = (inlier | ~has_inlier).unsqueeze(1)  # (B, 1, N)
-        # Excluded points get +inf, never chosen by the min; every row keeps >= 1 candidate.
-        dist = dist.masked_fill(~candidate, float("inf"))
-    return dist.min(dim=2).values.mean()
+        candidate = inlier | ~has_inlier  # every sample keeps >= 1 candidate
+    return _nearest_dist(keypoints, points, candidate).mean()
 
 
 def smooth_l1(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.1) -> torch.Tensor:
@@ -174,21 +189,19 @@ def reconstruction_loss(
     Returns:
         Scalar tensor.
     """
-    dist = _pairwise_dist(points, recon)  # (B, N, R)
     if point_mask is None:
-        inlier = torch.ones(dist.shape[:2], dtype=torch.bool, device=dist.device)
+        inlier = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
     else:
         inlier = point_mask > 0.5 if point_mask.is_floating_point() else point_mask.bool()
-    inlier_f = inlier.to(dist.dtype)
+    inlier_f = inlier.to(points.dtype)
     num_inliers = inlier_f.sum(dim=1)  # (B,)
 
-    obs_to_recon = dist.min(dim=2).values  # (B, N)
+    obs_to_recon = _nearest_dist(points, recon)  # (B, N)
     obs_term = (obs_to_recon * inlier_f).sum(dim=1) / num_inliers.clamp_min(1.0)
 
-    # A finite stand-in (not inf) for outliers keeps 0 * value = 0 for the all-outlier sample.
-    big = torch.finfo(dist.dtype).max
-    recon_to_obs = torch.where(inlier.unsqueeze(2), dist, dist.new_full((), big)).min(dim=1).values
-    has_inlier = (num_inliers > 0).to(dist.dtype)
+    # All-outlier samples get an arbitrary finite distance here and are zeroed below.
+    recon_to_obs = _nearest_dist(recon, points, inlier)  # (B, R)
+    has_inlier = (num_inliers > 0).to(points.dtype)
     recon_term = torch.where(has_inlier[:, None] > 0, recon_to_obs, torch.zeros_like(recon_to_obs))
     recon_term = recon_term.mean(dim=1)
 

@@ -40,7 +40,7 @@ How the paper's ambiguities are resolved
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Callable, Literal
 
 import torch
 from torch import Tensor, nn
@@ -135,6 +135,10 @@ class CategoryMemory(nn.Module):
         self.gumbel_scale = gumbel_scale
         self.topk = topk
         self.inference_mode: InferenceMemoryMode = "frozen"
+        # Multi-process training sets this to a function (category, entries) -> (all categories,
+        # all entries) that gathers every rank's batch in rank order, so that each rank applies the
+        # same updates (with the same noise from an equally seeded generator) and banks stay equal.
+        self.entry_gatherer: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
 
         self.entry_mlp = nn.Sequential(
             nn.Linear(feat_dim, feat_dim), nn.ReLU(inplace=True), nn.Linear(feat_dim, entry_dim)
@@ -280,7 +284,10 @@ class CategoryMemory(nn.Module):
             F_aug (B, M, C); F_global itself for objects whose category is still warming up.
         """
         if self.updates_now:
-            bank = self.update(category, entries, noise=noise, generator=generator, write=True)
+            update_cats, update_entries = category, entries
+            if self.entry_gatherer is not None:
+                update_cats, update_entries = self.entry_gatherer(category, entries)
+            bank = self.update(update_cats, update_entries, noise=noise, generator=generator, write=True)
         else:
             bank = self.bank
         warm = self.fill >= self.length

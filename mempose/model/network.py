@@ -179,7 +179,8 @@ class MemPose(nn.Module):
             choose_idx: (B, N) int64 pixel indices into the 224x224 crop.
             fps_idx: FPS index chain of ``points`` (see module docstring); computed when None.
             point_aug: training-only augmentation applied to the centred points after the image
-                features are gathered, as in AG-Pose.
+                features are gathered, as in AG-Pose. A given ``fps_idx`` is used as is (FPS is
+                invariant to the rotation, shift and isotropic scale, up to float ties).
         """
         centroid = points.mean(dim=1)
         centred = points - centroid.unsqueeze(1)
@@ -188,8 +189,10 @@ class MemPose(nn.Module):
         # implementation; centring first would add float rounding that differs between libraries).
         fps_cloud = points
         if point_aug is not None:
+            # A similarity transform keeps every distance ratio, so a chain computed on the
+            # un-augmented points (e.g. by the data loader) stays valid; otherwise sample the
+            # cloud the point branch actually sees.
             centred = point_aug.apply(centred)
-            fps_idx = None  # sample on the cloud the point branch actually sees
             fps_cloud = centred
         if fps_idx is None:
             with torch.no_grad():

@@ -1,0 +1,1 @@
+"""mempose-train: training loop, schedule, checkpoints, exact resume, DDP."""

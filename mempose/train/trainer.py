@@ -1,0 +1,313 @@
+"""``mempose-train``: Adam + cyclic learning rate on NOCS-layout data, exact resume, optional DDP.
+
+What makes resume exact (bit-for-bit on the same machine and thread count):
+
+* the batch order is a pure function of (seed, epoch): a permutation from
+  ``np.random.default_rng((seed, epoch))``, split into batches (incomplete last batch dropped);
+* every sample's randomness is a pure function of (seed, epoch, index) (the dataset's contract);
+* the in-network augmentation and the memory noise come from two ``torch.Generator`` s whose states
+  are saved; so are the global torch RNG (dropout), the optimizer, the scheduler and the iteration;
+* the memory buffers are part of the model state dict.
+
+Multi-GPU: run under ``torchrun``; rank r takes the r-th slice of every global batch, gradients are
+averaged by DDP, and the memory entries of all ranks are gathered (in rank order) before the update,
+which every rank applies with the same noise, so the banks stay identical on every rank.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+from mempose.model.checkpoint import atomic_torch_save, read_checkpoint
+from mempose.model.config import get_preset
+from mempose.model.losses import MemPoseLoss
+from mempose.model.network import MemPose, random_point_augmentation
+from mempose.runtime.fps import fps_index_chain
+
+TARGET_KEYS = ("rotation", "translation", "size", "points", "point_mask")
+
+
+@dataclass
+class TrainSettings:
+    data: list[str]
+    out: str
+    preset: str = "tiny"
+    init: str | None = None  # start from this checkpoint (e.g. mempose-init with DINOv2 weights)
+    iters: int = 1000
+    batch: int = 16  # global batch (split over ranks)
+    base_lr: float = 2e-5
+    max_lr: float = 5e-4
+    cycles: int = 3  # triangular2 cycles over the run (AG-Pose: 3 over 120k iterations)
+    seed: int = 0
+    save_every: int = 200
+    log_every: int = 10
+    workers: int = 0
+    resume: bool = False
+    memory_length: int | None = None  # override of the preset (0 = the no-memory baseline)
+    device: str = "auto"
+    threads: int | None = None
+    progress: bool = True
+    extra_meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def gather_entries(category: Tensor, entries: Tensor) -> tuple[Tensor, Tensor]:
+    """All ranks' (category, entry) in rank order; the local slice keeps its autograd graph."""
+    rank, world = _dist_info()
+    cats = [torch.empty_like(category) for _ in range(world)]
+    ents = [torch.empty_like(entries) for _ in range(world)]
+    dist.all_gather(cats, category.contiguous())
+    dist.all_gather(ents, entries.detach().contiguous())
+    ents[rank] = entries
+    return torch.cat(cats), torch.cat(ents)
+
+
+def epoch_batches(num_items: int, batch: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """The global batches of one epoch: a seeded permutation cut into full batches."""
+    order = np.random.default_rng((seed, epoch)).permutation(num_items)
+    count = num_items // batch
+    return [order[i * batch:(i + 1) * batch] for i in range(count)]
+
+
+def batch_stream(dataset, batch: int, seed: int, start_iter: int, rank: int, world: int) -> Iterator[tuple[int, int, np.ndarray]]:
+    """(iteration, epoch, this rank's item indices) from ``start_iter`` on, forever."""
+    per_epoch = len(dataset) // batch
+    if per_epoch == 0:
+        raise ValueError(f"{len(dataset)} training frames are fewer than one batch of {batch}")
+    iteration = start_iter
+    while True:
+        epoch, offset = divmod(iteration, per_epoch)
+        batches = epoch_batches(len(dataset), batch, seed, epoch)
+        for global_batch in batches[offset:]:
+            yield iteration, epoch, np.array_split(global_batch, world)[rank]
+            iteration += 1
+
+
+def collate(items: list[dict]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        out[key] = torch.stack(values) if isinstance(values[0], Tensor) else values
+    return out
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, settings: TrainSettings) -> torch.optim.lr_scheduler.CyclicLR:
+    step_up = max(1, settings.iters // (2 * settings.cycles))
+    return torch.optim.lr_scheduler.CyclicLR(
+        optimizer, base_lr=settings.base_lr, max_lr=settings.max_lr, step_size_up=step_up,
+        mode="triangular2", cycle_momentum=False,
+    )
+
+
+def build_model(settings: TrainSettings) -> MemPose:
+    if settings.init:
+        model = MemPose.from_checkpoint(settings.init)
+        if settings.memory_length is not None and settings.memory_length != model.config.memory_length:
+            raise ValueError("--memory-length cannot change the memory of an --init checkpoint")
+        return model
+    config = get_preset(settings.preset)
+    if settings.memory_length is not None:
+        config = config.replace(memory_length=settings.memory_length)
+    torch.manual_seed(settings.seed)
+    return MemPose(config)
+
+
+def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
+    """Run (or resume) training; returns a summary. ``dataset`` defaults to NocsTrainDataset(settings.data)."""
+    rank, world = _dist_info()
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
+    device = torch.device("cuda" if settings.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if settings.device == "auto" else settings.device))
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
+        torch.cuda.set_device(device)
+    if settings.batch % world:
+        raise ValueError(f"global batch {settings.batch} is not divisible by {world} ranks")
+    if dataset is None:
+        from mempose.data.dataset import NocsTrainDataset
+
+        dataset = NocsTrainDataset(settings.data, seed=settings.seed)
+
+    model = build_model(settings).to(device)
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=settings.base_lr, weight_decay=0.0)
+    scheduler = make_scheduler(optimizer, settings)
+    weights = model.config.loss_weights
+    criterion = MemPoseLoss(**weights)
+    aug_gen = torch.Generator().manual_seed(settings.seed * 1000 + 1)
+    mem_gen = torch.Generator().manual_seed(settings.seed * 1000 + 2)  # same on every rank
+    history: list[dict[str, float]] = []
+    start_iter = 0
+    out_path = Path(settings.out)
+
+    if settings.resume and out_path.exists():
+        payload = read_checkpoint(out_path)
+        model.load_state_dict(payload["state_dict"])
+        extra = payload["extra"]
+        optimizer.load_state_dict(extra["optimizer"])
+        scheduler.load_state_dict(extra["scheduler"])
+        aug_gen.set_state(extra["aug_generator"])
+        mem_gen.set_state(extra["memory_generator"])
+        torch.set_rng_state(extra["torch_rng"])
+        if device.type == "cuda" and "cuda_rng" in extra:
+            torch.cuda.set_rng_state(extra["cuda_rng"], device)
+        history = json.loads(extra["history"])
+        start_iter = int(payload["train_meta"]["iterations"])
+        if rank == 0:
+            print(f"resuming {out_path} at iteration {start_iter}")
+
+    net: torch.nn.Module = model
+    if world > 1:
+        model.memory.entry_gatherer = gather_entries if model.memory is not None else None
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
+
+    def save(iteration: int) -> None:
+        if rank != 0:
+            return
+        extra = {
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "aug_generator": aug_gen.get_state(),
+            "memory_generator": mem_gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "history": json.dumps(history),
+        }
+        if device.type == "cuda":
+            extra["cuda_rng"] = torch.cuda.get_rng_state(device)
+        meta = {
+            "iterations": iteration,
+            "settings": json.dumps({k: v for k, v in asdict(settings).items() if k != "extra_meta"}),
+            "world_size": world,
+            "torch_version": str(torch.__version__),
+            "last_loss": history[-1] if history else None,
+            **settings.extra_meta,
+        }
+        atomic_torch_save(model.checkpoint_dict(train_meta=meta, extra=extra), out_path)
+
+    progress = None
+    if settings.progress and rank == 0 and start_iter < settings.iters:
+        from tqdm import tqdm
+
+        progress = tqdm(total=settings.iters, initial=start_iter, desc="train", dynamic_ncols=True, file=sys.stderr)
+    t_start = time.perf_counter()
+    running: dict[str, float] = {}
+    last_epoch = -1
+    for iteration, epoch, indices in batch_stream(dataset, settings.batch, settings.seed, start_iter, rank, world):
+        if iteration >= settings.iters:
+            break
+        if epoch != last_epoch and hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+            last_epoch = epoch
+        batch = collate([dataset[int(i)] for i in indices])
+        tensors = {k: v.to(device) for k, v in batch.items() if isinstance(v, Tensor)}
+        aug = random_point_augmentation(len(indices), generator=aug_gen)
+        aug = type(aug)(*(t.to(device) for t in aug))
+        # FPS on the CPU with open3d (canonical chain, ~2 ms per cloud) instead of the torch loop.
+        fps = [torch.from_numpy(level).to(device) for level in
+               fps_index_chain(batch["points"].numpy(), model.config.sa_npoints, backend="open3d")]
+        out = net(tensors["rgb"], tensors["points"], tensors["choose_idx"], tensors["category"],
+                  fps_idx=fps, point_aug=aug, generator=mem_gen)
+        total, terms = criterion(out, {k: tensors[k] for k in TARGET_KEYS if k in tensors})
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"non-finite loss at iteration {iteration}: "
+                                     f"{ {k: float(v) for k, v in terms.items()} }")
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        scheduler.step()
+        for key, value in {"total": total, **terms}.items():
+            running[key] = running.get(key, 0.0) + float(value)
+        done = iteration + 1
+        if done % settings.log_every == 0 or done == settings.iters:
+            steps = settings.log_every if done % settings.log_every == 0 else done % settings.log_every
+            record = {"iter": done, "lr": optimizer.param_groups[0]["lr"],
+                      **{k: v / steps for k, v in running.items()}}
+            history.append(record)
+            running = {}
+            if progress is not None:
+                progress.set_postfix({k: f"{record[k]:.3g}" for k in ("total", "pose", "nocs", "rec") if k in record})
+        if progress is not None:
+            progress.update(1)
+        if done % settings.save_every == 0 or done == settings.iters:
+            save(done)
+    if progress is not None:
+        progress.close()
+    seconds = time.perf_counter() - t_start
+    if start_iter >= settings.iters and rank == 0:
+        print(f"{out_path} already holds {start_iter} >= {settings.iters} iterations; nothing to do")
+    return {"iterations": settings.iters, "seconds": seconds, "history": history, "rank": rank, "world": world}
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="mempose-train", description="Train MemPose on NOCS-layout data.")
+    parser.add_argument("--preset", default="tiny", help="network preset (ignored with --init)")
+    parser.add_argument("--init", default=None, help="start from this checkpoint (mempose-init output)")
+    parser.add_argument("--data", action="append", required=True, help="NOCS-layout root (repeatable)")
+    parser.add_argument("--iters", type=int, required=True)
+    parser.add_argument("--batch", type=int, default=16, help="global batch size")
+    parser.add_argument("--out", required=True, help="checkpoint to write (atomically, periodically)")
+    parser.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--save-every", type=int, default=200)
+    parser.add_argument("--log-every", type=int, default=10)
+    parser.add_argument("--base-lr", type=float, default=2e-5)
+    parser.add_argument("--max-lr", type=float, default=5e-4)
+    parser.add_argument("--cycles", type=int, default=3)
+    parser.add_argument("--memory-length", type=int, default=None, help="override L (0 = no memory)")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--log", default=None, help="also write the loss history as JSON lines here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    settings = TrainSettings(
+        data=args.data, out=args.out, preset=args.preset, init=args.init, iters=args.iters, batch=args.batch,
+        base_lr=args.base_lr, max_lr=args.max_lr, cycles=args.cycles, seed=args.seed,
+        save_every=args.save_every, log_every=args.log_every, resume=args.resume,
+        memory_length=args.memory_length, device=args.device, threads=args.threads,
+        progress=not args.no_progress, extra_meta={"command": " ".join(sys.argv)},
+    )
+    try:
+        summary = train(settings)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"mempose-train: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if summary["rank"] == 0:
+        if args.log:
+            with open(args.log, "w") as handle:
+                for record in summary["history"]:
+                    handle.write(json.dumps(record) + "\n")
+        last = summary["history"][-1] if summary["history"] else {}
+        print(f"trained to iteration {summary['iterations']} in {summary['seconds']:.0f} s; last losses "
+              + ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("iter",)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
