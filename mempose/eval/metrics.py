@@ -556,7 +556,9 @@ def evaluate(
                 continue
             gt_rts, gt_scales = record["gt_RTs"][gt_sel], record["gt_scales"][gt_sel]
             # Handle visibility only matters for mugs; every other class counts as visible.
-            visibility = record["gt_handle_visibility"][gt_sel] if name == "mug" else np.ones(gt_sel.sum(), np.int64)
+            visibility = record["gt_handle_visibility"][gt_sel]
+            if name != "mug":
+                visibility = np.ones_like(visibility)
             scores = record["pred_scores"][pred_sel]
             order = np.argsort(scores)[::-1]
             pred_rts, pred_scales = record["pred_RTs"][pred_sel][order], record["pred_scales"][pred_sel][order]

@@ -1,0 +1,182 @@
+"""``mempose-eval RESULTS [--json OUT] [--iou {original,corrected}] [--skip-bad]``.
+
+RESULTS is a directory searched recursively for ``*.pkl`` (sorted), or one pickle holding a
+per-image result dict or a list of them (NOCS result format, ``docs/data_formats.md``). Prints a
+markdown table (rows: mean, then each class; columns IoU25, IoU50, IoU75, 5°2cm, 5°5cm, 10°2cm,
+10°5cm, in percent) with the counts of images and instances. ``--json OUT`` writes
+``{"mean": {...}, "per_class": {"bottle": {...}, ...}}`` with the keys ``IoU25 ... 10deg5cm`` in
+percent (NaN as null).
+
+Exit status: 0 evaluated, 2 usage error or bad input (unreadable / corrupt pickle, missing key,
+empty directory). Pickles execute code when loaded: evaluate only files you trust.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pickle
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from mempose.eval.iou import IOU_VARIANTS
+from mempose.eval.metrics import TABLE_COLUMNS, ResultFormatError, evaluate, validate_result
+
+__all__ = ["build_parser", "format_table", "load_results", "main", "table_to_json"]
+
+_HEADERS = {"IoU25": "IoU25", "IoU50": "IoU50", "IoU75": "IoU75", "5deg2cm": "5°2cm",
+            "5deg5cm": "5°5cm", "10deg2cm": "10°2cm", "10deg5cm": "10°5cm"}
+
+
+def _read_pickle(path: Path) -> Any:
+    try:
+        with open(path, "rb") as handle:
+            return pickle.load(handle)
+    except UnicodeDecodeError:
+        # Python 2 pickles of NumPy arrays (original NOCS tooling) need latin1 for their bytes.
+        try:
+            with open(path, "rb") as handle:
+                return pickle.load(handle, encoding="latin1")
+        except Exception as exc:
+            raise ResultFormatError(f"{path}: cannot read pickle ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # truncated, not a pickle, missing class, permissions ...
+        raise ResultFormatError(f"{path}: cannot read pickle ({type(exc).__name__}: {exc})") from None
+
+
+def _dicts_in(path: Path, payload: Any) -> list[tuple[str, Any]]:
+    """(source name, entry) pairs of one pickle's payload: a dict, or a list / tuple of dicts."""
+    if isinstance(payload, dict):
+        return [(str(path), payload)]
+    if isinstance(payload, (list, tuple)):
+        return [(f"{path}[{i}]", entry) for i, entry in enumerate(payload)]
+    raise ResultFormatError(f"{path}: expected a result dict or a list of them, got {type(payload).__name__}")
+
+
+def load_results(
+    path: str | Path, skip_bad: bool = False, report: Callable[[str], None] | None = None
+) -> tuple[list[dict], list[str]]:
+    """Read and validate result pickles.
+
+    Args:
+        path: a directory (every ``*.pkl`` below it, sorted by path) or one pickle file.
+        skip_bad: report and skip an unreadable file or an invalid dict instead of raising.
+        report: where skip messages go (default: stderr).
+
+    Returns:
+        ``(results, sources)``: the valid dicts, unmodified, and a name for each
+        (``file`` or ``file[i]`` for entries of a list).
+
+    Raises:
+        ResultFormatError: path missing, no pickles, nothing valid left, or (without ``skip_bad``)
+            the first bad file / dict; the message names the file and the key.
+    """
+    path = Path(path)
+    report = report or (lambda message: print(f"mempose-eval: {message}", file=sys.stderr))
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*.pkl") if p.is_file())
+        if not files:
+            raise ResultFormatError(f"{path}: no *.pkl result files found (searched recursively)")
+    elif path.is_file():
+        files = [path]
+    else:
+        raise ResultFormatError(f"{path}: no such file or directory")
+
+    results, sources = [], []
+    for file in files:
+        try:
+            entries = _dicts_in(file, _read_pickle(file))
+        except ResultFormatError as exc:
+            if not skip_bad:
+                raise
+            report(f"skipped {exc}")
+            continue
+        for source, entry in entries:
+            try:
+                validate_result(entry, source)
+            except ResultFormatError as exc:
+                if not skip_bad:
+                    raise
+                report(f"skipped {exc}")
+                continue
+            results.append(entry)
+            sources.append(source)
+    if not results:
+        raise ResultFormatError(f"{path}: no valid result dicts to evaluate")
+    return results, sources
+
+
+def _cell(value: float) -> str:
+    return "NaN" if math.isnan(value) else f"{value:.1f}"
+
+
+def format_table(evaluation: dict) -> str:
+    """Markdown table of :func:`~mempose.eval.metrics.evaluate`'s ``table`` (percent, 1 decimal)."""
+    table = evaluation["table"]
+    names = [name for name, _, _ in TABLE_COLUMNS]
+    lines = [
+        "| class | " + " | ".join(_HEADERS.get(n, n) for n in names) + " |",
+        "|---|" + "---:|" * len(names),
+        "| mean | " + " | ".join(_cell(table["mean"][n]) for n in names) + " |",
+    ]
+    for class_name, row in table["per_class"].items():
+        lines.append(f"| {class_name} | " + " | ".join(_cell(row[n]) for n in names) + " |")
+    return "\n".join(lines)
+
+
+def table_to_json(table: dict) -> dict:
+    """The table with NaN replaced by None (JSON null); values stay in percent."""
+    def clean(row: dict) -> dict:
+        return {key: (None if math.isnan(value) else value) for key, value in row.items()}
+
+    return {"mean": clean(table["mean"]),
+            "per_class": {name: clean(row) for name, row in table["per_class"].items()}}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mempose-eval",
+        description="REAL275 / CAMERA25 evaluation of NOCS-format result pickles (NOCS / AG-Pose protocol).",
+    )
+    parser.add_argument("results", help="directory searched recursively for *.pkl, or one result pickle")
+    parser.add_argument("--json", dest="json_out", default=None, metavar="OUT",
+                        help="also write the table (percent, NaN as null) to this JSON file")
+    parser.add_argument("--iou", choices=IOU_VARIANTS, default="original",
+                        help="3D IoU: 'original' = the reference per-corner IoU of published tables "
+                             "(default); 'corrected' = camera-frame axis-aligned IoU (CATRE). "
+                             "Pose columns are the same under both")
+    parser.add_argument("--skip-bad", action="store_true",
+                        help="report and skip unreadable pickles and invalid result dicts")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        results, sources = load_results(args.results, skip_bad=args.skip_bad)
+        evaluation = evaluate(results, iou=args.iou, sources=sources)
+    except ResultFormatError as exc:
+        print(f"mempose-eval: error: {exc}", file=sys.stderr)
+        return 2
+
+    iou_label = "original (NOCS reference)" if args.iou == "original" else "corrected (axis-aligned, CATRE)"
+    print(
+        f"{evaluation['num_images']} images evaluated ({evaluation['num_empty_images']} without GT or "
+        f"predictions skipped), {evaluation['num_gt_instances']} GT instances, "
+        f"{evaluation['num_pred_instances']} predictions; 3D IoU: {iou_label}; AP in %\n"
+    )
+    print(format_table(evaluation))
+    if args.json_out is not None:
+        out = Path(args.json_out)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(table_to_json(evaluation["table"]), indent=2, allow_nan=False) + "\n")
+        except OSError as exc:
+            print(f"mempose-eval: error: cannot write {out}: {exc}", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
