@@ -109,16 +109,25 @@ def open_source(images: str, layout: str, segmentation: str | None, intrinsics: 
         raise UsageError(f"{root}: image folder not found")
     if layout == "auto":
         layout = "simple" if (root / "color").is_dir() and (root / "depth").is_dir() else "nocs"
-    names = find_simple_frames(root) if layout == "simple" else find_nocs_frames(root)
-    if not names:
-        raise UsageError(f"{root}: no frames found in the {layout} layout (see docs/data_formats.md)")
-    seg: dict[str, Path] = {}
+    seg_results = None
     if segmentation:
         if layout != "nocs":
             raise UsageError("--segmentation applies to the NOCS layout")
-        seg = {k: Path(v) for k, v in find_segmentation_results(segmentation).items()}
-        if not seg:
+        if not Path(segmentation).is_dir():
+            raise UsageError(f"{segmentation}: segmentation folder not found")
+        seg_results = find_segmentation_results(segmentation)
+        if not seg_results:
             raise UsageError(f"{segmentation}: no results_*.pkl segmentation files found")
+    if layout == "simple":
+        names = find_simple_frames(root)
+    else:
+        names = find_nocs_frames(root, segmentation=seg_results)
+    if not names:
+        raise UsageError(f"{root}: no frames found in the {layout} layout (see docs/data_formats.md)")
+    seg: dict[str, Path] = {}
+    if seg_results is not None:
+        # Map each frame to its results pickle (matched on trailing path components).
+        seg = {name: Path(path) for name, path in find_segmentation_results(segmentation, stems=names).items()}
     return FrameSource(root, layout, names, seg, intrinsics)
 
 
