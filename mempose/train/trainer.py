@@ -253,7 +253,8 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     seconds = time.perf_counter() - t_start
     if start_iter >= settings.iters and rank == 0:
         print(f"{out_path} already holds {start_iter} >= {settings.iters} iterations; nothing to do")
-    return {"iterations": settings.iters, "seconds": seconds, "history": history, "rank": rank, "world": world}
+    return {"iterations": settings.iters, "seconds": seconds, "history": history, "rank": rank, "world": world,
+            "model": model}
 
 
 def main(argv: list[str] | None = None) -> int:

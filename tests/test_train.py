@@ -1,0 +1,109 @@
+"""mempose-train on real synthetic NOCS-layout files: loss goes down, resume is exact, DDP keeps banks equal."""
+from __future__ import annotations
+
+import os
+import socket
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from mempose.data.dataset import NocsTrainDataset
+from mempose.data.synth import main as synth_main
+from mempose.model.checkpoint import read_checkpoint
+from mempose.model.network import MemPose
+from mempose.train.trainer import TrainSettings, batch_stream, epoch_batches, main as train_main, train
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    assert synth_main(["--out", str(root), "--frames", "8", "--seed", "3", "--split", "train", "--no-progress"]) == 0
+    return root
+
+
+def settings(out, data, **kw) -> TrainSettings:
+    base = dict(data=[str(data)], out=str(out), preset="tiny", iters=6, batch=4, seed=0, save_every=3,
+                log_every=1, progress=False, threads=1)
+    base.update(kw)
+    return TrainSettings(**base)
+
+
+def test_epoch_batches_cover_items_once_and_are_seeded():
+    batches = epoch_batches(10, 3, seed=1, epoch=0)
+    flat = np.concatenate(batches)
+    assert len(batches) == 3 and len(set(flat.tolist())) == 9
+    assert all(np.array_equal(a, b) for a, b in zip(batches, epoch_batches(10, 3, seed=1, epoch=0)))
+    assert not all(np.array_equal(a, b) for a, b in zip(batches, epoch_batches(10, 3, seed=1, epoch=1)))
+    stream = batch_stream(list(range(10)), 3, seed=1, start_iter=4, rank=0, world=1)
+    iteration, epoch, idx = next(stream)
+    assert (iteration, epoch) == (4, 1) and np.array_equal(idx, epoch_batches(10, 3, 1, 1)[1])
+
+
+def test_training_lowers_the_loss(tmp_path, synth_root):
+    summary = train(settings(tmp_path / "ckpt.pt", synth_root, iters=24, max_lr=1e-3, base_lr=1e-3, cycles=1,
+                             save_every=24))
+    totals = [h["total"] for h in summary["history"]]
+    assert len(totals) == 24
+    assert np.mean(totals[-6:]) < 0.8 * np.mean(totals[:6]), totals
+    model = MemPose.from_checkpoint(tmp_path / "ckpt.pt")
+    assert model.train_meta["iterations"] == 24
+    assert int(model.memory.fill.sum()) == 24 * 4  # every sample pushed one entry (warm-up)
+
+
+def test_resume_continues_bit_for_bit(tmp_path, synth_root):
+    straight = tmp_path / "straight.pt"
+    train(settings(straight, synth_root, iters=6))
+    split = tmp_path / "split.pt"
+    train(settings(split, synth_root, iters=3))
+    train(settings(split, synth_root, iters=6, resume=True))
+    a, b = read_checkpoint(straight), read_checkpoint(split)
+    assert a["train_meta"]["iterations"] == b["train_meta"]["iterations"] == 6
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    assert a["extra"]["history"] == b["extra"]["history"]
+
+
+def test_cli_trains_and_reports_usage_errors(tmp_path, synth_root, capsys):
+    out = tmp_path / "cli.pt"
+    log = tmp_path / "log.jsonl"
+    code = train_main(["--data", str(synth_root), "--iters", "2", "--batch", "2", "--out", str(out),
+                       "--log", str(log), "--log-every", "1", "--no-progress", "--threads", "1"])
+    assert code == 0 and out.exists() and len(log.read_text().splitlines()) == 2
+    assert train_main(["--data", str(synth_root), "--iters", "2", "--batch", "64", "--out", str(tmp_path / "x.pt"),
+                       "--no-progress"]) == 2
+    assert "fewer than one batch" in capsys.readouterr().err
+
+
+def _ddp_worker(rank: int, world: int, port: int, data: str, out_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        s = settings(os.path.join(out_dir, "ddp.pt"), data, iters=3, batch=4, save_every=3)
+        summary = train(s, dataset=NocsTrainDataset([data], seed=0))
+        bank = summary["model"].memory.bank.numpy()
+        np.save(os.path.join(out_dir, f"bank{rank}.npy"), bank)
+        np.save(os.path.join(out_dir, f"fill{rank}.npy"), summary["model"].memory.fill.numpy())
+        weights = torch.cat([p.detach().flatten() for p in summary["model"].parameters()]).numpy()
+        np.save(os.path.join(out_dir, f"weights{rank}.npy"), weights)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not dist.is_available(), reason="torch.distributed not built")
+def test_ddp_two_ranks_keep_identical_memory(tmp_path, synth_root):
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    mp.spawn(_ddp_worker, args=(2, port, str(synth_root), str(tmp_path)), nprocs=2, join=True)
+    bank0, bank1 = np.load(tmp_path / "bank0.npy"), np.load(tmp_path / "bank1.npy")
+    assert np.array_equal(bank0, bank1)
+    fill = np.load(tmp_path / "fill0.npy")
+    assert np.array_equal(fill, np.load(tmp_path / "fill1.npy")) and fill.sum() == 3 * 4  # all ranks' entries
+    assert np.array_equal(np.load(tmp_path / "weights0.npy"), np.load(tmp_path / "weights1.npy"))
+    assert (tmp_path / "ddp.pt").exists()
