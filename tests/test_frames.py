@@ -144,9 +144,12 @@ def test_find_nocs_frames_recursive(tmp_path):
     write_nocs_frame(tmp_path, "scene_1/0000")
     write_nocs_frame(tmp_path, "scene_1/0003", mask=False)  # no mask and no segmentation: not a frame
     (tmp_path / "scene_1" / "0009_color.png").write_bytes(b"")  # no depth: not a frame
-    assert find_nocs_frames(tmp_path) == ["scene_1/0000", "scene_2/0001"]
-    assert find_nocs_frames(tmp_path, segmentation={"scene_1/0003": "x"}) == [
-        "scene_1/0000", "scene_1/0003", "scene_2/0001"]
+    # Frames missing a part are listed, so that reading them reports the missing file.
+    assert find_nocs_frames(tmp_path) == ["scene_1/0000", "scene_1/0003", "scene_1/0009", "scene_2/0001"]
+    with pytest.raises(FrameError, match="0009_color.png"):  # an empty file
+        read_nocs_frame(tmp_path, "scene_1/0009")
+    with pytest.raises(FrameError, match="0003_mask.png"):
+        read_nocs_frame(tmp_path, "scene_1/0003")
     with pytest.raises(FrameError, match="not found"):
         find_nocs_frames(tmp_path / "nope")
 
@@ -372,8 +375,9 @@ def test_simple_16bit_mask_and_intrinsics_without_camera_json(tmp_path):
 
 def test_simple_layout_errors(tmp_path):
     write_simple(tmp_path, labels={"1": "spoon"})
-    with pytest.raises(FrameError, match=r"unknown category 'spoon'.*known: bottle, bowl, camera, can, laptop, mug"):
-        read_simple_frame(tmp_path, "000000")
+    # An unknown name is passed through (the runner rejects that one object and keeps the others).
+    spoon = read_simple_frame(tmp_path, "000000")
+    assert [i.category for i in spoon.instances if i.instance_id == 1] == ["spoon"]
     (tmp_path / "labels.json").unlink()
     with pytest.raises(FrameError, match="missing labels"):
         read_simple_frame(tmp_path, "000000")

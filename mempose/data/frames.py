@@ -243,19 +243,18 @@ def guess_nocs_intrinsics(root: str | os.PathLike, stem: str = "") -> Intrinsics
 def find_nocs_frames(root: str | os.PathLike, segmentation: Mapping[str, Any] | None = None) -> list[str]:
     """Sorted stems of all NOCS-layout frames under ``root`` (recursively).
 
-    A frame is a ``<stem>_color.png`` with a ``<stem>_depth.png`` (or ``_composed.png``) and either
-    a ``<stem>_mask.png`` or an entry in ``segmentation`` (from :func:`find_segmentation_results`).
+    A frame is any stem with a ``_color.png``, ``_depth.png`` or ``_mask.png`` file: a frame missing
+    one of its parts is still listed, so that reading it fails with the missing file named instead of
+    the frame silently disappearing from the run. (``segmentation`` is accepted for callers that
+    pass it; frames are found from their image files either way.)
     """
     root = Path(root)
     if not root.is_dir():
         raise FrameError(f"{root}: dataset folder not found")
-    stems = []
-    for color in root.rglob("*_color.png"):
-        stem = color.relative_to(root).as_posix()[: -len("_color.png")]
-        if not _nocs_depth_path(root, stem).is_file():
-            continue
-        if (root / f"{stem}_mask.png").is_file() or (segmentation is not None and stem in segmentation):
-            stems.append(stem)
+    stems = set()
+    for suffix in ("_color.png", "_depth.png", "_mask.png"):
+        for path in root.rglob(f"*{suffix}"):
+            stems.add(path.relative_to(root).as_posix()[: -len(suffix)])
     return sorted(stems)
 
 
@@ -717,11 +716,9 @@ def read_simple_frame(
             instance_id = int(key)
         except (TypeError, ValueError):
             raise FrameError(f"{label_path}: instance id {key!r} is not an integer") from None
-        category = known.get(str(value).strip().lower())
-        if category is None:
-            raise FrameError(f"{label_path}: unknown category {value!r} for instance {instance_id} "
-                             f"(known: {', '.join(categories)})")
-        labels[instance_id] = category
+        # An unknown name is kept as written: the caller reports that one object and goes on
+        # with the frame's other objects.
+        labels[instance_id] = known.get(str(value).strip().lower(), str(value).strip())
 
     warnings = []
     instances = []

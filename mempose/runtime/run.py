@@ -198,8 +198,8 @@ class Runner:
                 objects.append(obj)
                 try:
                     if inst.category not in self.session.categories:
-                        raise InstanceError(f"unknown category {inst.category!r}; the model knows "
-                                            f"{self.session.categories}")
+                        raise InstanceError(f"unknown category {inst.category!r} in the frame's labels; the "
+                                            f"model knows {self.session.categories}")
                     prepared = instance_inputs(frame.rgb, frame.depth_m, frame.mask_of(inst), inst.bbox, intr,
                                                num_points=self.session.num_points,
                                                image_size=self.session.image_size, rng=rng)

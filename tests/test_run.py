@@ -1,0 +1,281 @@
+"""mempose-run end to end on real PNG frame folders (NOCS layout and the simple layout), and bad input."""
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mempose.data.frames import read_nocs_frame
+from mempose.data.preprocess import instance_inputs
+from mempose.data.synth import main as synth_main
+from mempose.eval.cli import main as eval_main
+from mempose.export.exporter import export_model
+from mempose.memory_bank import MemoryBank
+from mempose.model.config import get_preset
+from mempose.model.network import MemPose
+from mempose.runtime.run import main as run_main
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("model")
+    torch.manual_seed(0)
+    model = MemPose(get_preset("tiny"))
+    mem = model.memory
+    with torch.no_grad():  # warm memory so that reads (and, when updating, merges) really happen
+        mem.bank.copy_(torch.nn.functional.layer_norm(torch.randn(mem.bank.shape), (mem.entry_dim,)))
+        mem.fill.fill_(mem.length)
+    model.save_checkpoint(root / "tiny.pt")
+    return export_model(root / "tiny.pt", verify=False, log=lambda _: None).out_dir
+
+
+@pytest.fixture(scope="module")
+def nocs_frames(tmp_path_factory):
+    root = tmp_path_factory.mktemp("frames")
+    assert synth_main(["--out", str(root), "--frames", "4", "--seed", "5", "--split", "test",
+                       "--frames-per-scene", "2", "--no-progress"]) == 0
+    return root
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    lines = path.read_text().splitlines()
+    return [json.loads(line) for line in lines]
+
+
+def torch_poses(checkpoint: Path, root: Path, stem: str, seed: int = 0) -> dict[int, dict[str, np.ndarray]]:
+    """What the torch model predicts for a frame given the same preprocessing (same sampling seed)."""
+    model = MemPose.from_checkpoint(checkpoint)
+    frame = read_nocs_frame(root, stem)
+    rng = np.random.default_rng((seed, zlib.crc32(stem.encode())))
+    prepared = [(inst, instance_inputs(frame.rgb, frame.depth_m, frame.mask_of(inst), inst.bbox, frame.intrinsics,
+                                       rng=rng)) for inst in frame.instances]
+    stack = lambda key, dtype: torch.from_numpy(np.stack([p[key] for _, p in prepared]).astype(dtype))
+    cats = torch.tensor([model.config.categories.index(i.category) for i, _ in prepared])
+    with torch.no_grad():
+        out = model(stack("rgb", np.float32), stack("points", np.float32), stack("choose_idx", np.int64), cats)
+    return {inst.instance_id: {k: out[k][n].numpy() for k in ("rotation", "translation", "size")}
+            for n, (inst, _) in enumerate(prepared)}
+
+
+def test_nocs_layout_run_matches_torch_and_writes_every_output(model_dir, nocs_frames, tmp_path):
+    out = tmp_path / "out"
+    code = run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--vis",
+                     "--no-progress"])
+    assert code == 0
+    records = read_jsonl(out / "poses.jsonl")
+    assert len(records) == 4 and all(r["status"] == "ok" for r in records)
+    checkpoint = model_dir.parent / "tiny.pt"
+    for record in records:
+        assert set(record["timing_ms"]) >= {"preprocess", "encoder", "memory_read", "pose_head", "postprocess"}
+        expected = torch_poses(checkpoint, nocs_frames, record["frame"])
+        assert len(record["objects"]) == len(expected) > 0
+        for obj in record["objects"]:
+            ref = expected[obj["instance_id"]]
+            assert np.abs(np.array(obj["R"]) - ref["rotation"]).max() < 1e-4
+            assert np.abs(np.array(obj["t"]) - ref["translation"]).max() < 1e-4
+            assert np.abs(np.array(obj["size"]) - ref["size"]).max() < 1e-4
+            srt = np.array(obj["sRT"])
+            assert np.allclose(srt[:3, :3], np.array(obj["R"]) * np.linalg.norm(obj["size"]), atol=1e-6)
+            assert np.allclose(srt[3], [0, 0, 0, 1])
+    results = sorted((out / "results").glob("results_*.pkl"))
+    assert len(results) == 4
+    with open(results[0], "rb") as handle:
+        first = pickle.load(handle)
+    assert {"gt_RTs", "gt_scales", "pred_RTs", "pred_scales", "pred_class_ids", "pred_scores"} <= set(first)
+    assert eval_main([str(out / "results"), "--json", str(tmp_path / "metrics.json")]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(metrics) == {"mean", "per_class"}
+    vis = sorted((out / "vis").glob("*.png"))
+    assert len(vis) == 4 and cv2.imread(str(vis[0])).shape == (480, 640, 3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 4 and summary["frames_failed"] == 0 and summary["fps"] > 0
+
+
+def make_simple_layout(nocs_root: Path, target: Path, stem: str) -> None:
+    """A user-camera folder built from one rendered NOCS frame (real PNG files)."""
+    for sub in ("color", "depth", "masks"):
+        (target / sub).mkdir(parents=True, exist_ok=True)
+    base = nocs_root / stem
+    shutil.copy(f"{base}_color.png", target / "color" / "000000.png")
+    shutil.copy(f"{base}_depth.png", target / "depth" / "000000.png")
+    mask = cv2.imread(f"{base}_mask.png")[:, :, 2]
+    ids = np.where(mask == 255, 0, mask).astype(np.uint8)
+    cv2.imwrite(str(target / "masks" / "000000.png"), ids)
+    with open(f"{base}_label.pkl", "rb") as handle:
+        label = pickle.load(handle)
+    names = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+    labels = {str(int(i)): names[int(c) - 1] for i, c in zip(label["instance_ids"], label["class_ids"])}
+    (target / "labels.json").write_text(json.dumps(labels))
+    (target / "camera.json").write_text(json.dumps({"fx": 591.0125, "fy": 590.16775, "cx": 322.525,
+                                                    "cy": 244.11084, "depth_scale": 0.001}))
+
+
+def test_simple_layout_gives_the_same_poses(model_dir, nocs_frames, tmp_path):
+    stem = (nocs_frames / "test_list.txt").read_text().split()[0]
+    simple = tmp_path / "capture"
+    make_simple_layout(nocs_frames, simple, stem)
+    out = tmp_path / "out"
+    assert run_main(["--images", str(simple), "--model", str(model_dir), "--out", str(out), "--no-progress"]) == 0
+    (record,) = read_jsonl(out / "poses.jsonl")
+    assert record["status"] == "ok" and record["frame"] == "000000"
+    assert all(o["status"] == "ok" for o in record["objects"]) and record["objects"]
+
+
+def test_update_memory_and_save_memory(model_dir, nocs_frames, tmp_path):
+    bank_path = tmp_path / "bank.npz"
+    before = MemoryBank.load(model_dir / "memory_bank.npz").state()["bank"]
+    code = run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(tmp_path / "o"),
+                     "--update-memory", "--save-memory", str(bank_path), "--no-progress"])
+    assert code == 0
+    saved = MemoryBank.load(bank_path).state()["bank"]
+    assert not np.array_equal(saved, before)
+    assert np.array_equal(MemoryBank.load(model_dir / "memory_bank.npz").state()["bank"], before)
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(tmp_path / "o2"),
+                     "--save-memory", str(model_dir / "memory_bank.npz"), "--no-progress"]) == 2
+
+
+def copy_frames(nocs_frames: Path, tmp_path: Path) -> tuple[Path, list[str]]:
+    root = tmp_path / "frames"
+    shutil.copytree(nocs_frames, root)
+    stems = (root / "test_list.txt").read_text().split()
+    return root, stems
+
+
+def run_and_read(model_dir: Path, root: Path, tmp_path: Path, *extra: str) -> tuple[int, list[dict]]:
+    out = tmp_path / "bad_out"
+    code = run_main(["--images", str(root), "--model", str(model_dir), "--out", str(out), "--no-progress",
+                     "--overwrite", *extra])
+    return code, read_jsonl(out / "poses.jsonl")
+
+
+def assert_others_complete(records: list[dict], bad_stem: str) -> None:
+    others = [r for r in records if r["frame"] != bad_stem]
+    assert others and all(r["status"] == "ok" and r["objects"] for r in others)
+    assert all("R" in o for r in others for o in r["objects"])
+
+
+def test_missing_depth_file(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    (root / f"{stems[1]}_depth.png").unlink()
+    code, records = run_and_read(model_dir, root, tmp_path)
+    assert code == 1
+    bad = next(r for r in records if r["frame"] == stems[1])
+    assert bad["status"] == "error" and f"{Path(stems[1]).name}_depth.png" in bad["error"]
+    assert_others_complete(records, stems[1])
+
+
+def test_corrupt_color_png(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    path = root / f"{stems[2]}_color.png"
+    path.write_bytes(path.read_bytes()[:200])
+    code, records = run_and_read(model_dir, root, tmp_path)
+    assert code == 1
+    bad = next(r for r in records if r["frame"] == stems[2])
+    assert "_color.png" in bad["error"]
+    assert_others_complete(records, stems[2])
+
+
+def test_all_zero_depth(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    cv2.imwrite(str(root / f"{stems[0]}_depth.png"), np.zeros((480, 640), np.uint16))
+    code, records = run_and_read(model_dir, root, tmp_path)
+    bad = next(r for r in records if r["frame"] == stems[0])
+    assert code == 1 and bad["status"] == "error" and "depth" in bad["error"].lower()
+    assert_others_complete(records, stems[0])
+
+
+def test_mask_with_too_few_valid_depth_pixels(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    mask = cv2.imread(str(root / f"{stems[0]}_mask.png"))
+    first_id = int(np.unique(mask[:, :, 2])[0])
+    inst = np.argwhere(mask[:, :, 2] == first_id)
+    mask[inst[7:, 0], inst[7:, 1]] = 255  # the object's mask keeps only 7 pixels
+    cv2.imwrite(str(root / f"{stems[0]}_mask.png"), mask)
+    code, records = run_and_read(model_dir, root, tmp_path)
+    frame = next(r for r in records if r["frame"] == stems[0])
+    obj = next(o for o in frame["objects"] if o["instance_id"] == first_id)
+    assert obj["status"] == "error" and "valid depth pixels" in obj["error"]
+    assert any(o["status"] == "ok" for o in frame["objects"])  # the frame's other objects still get poses
+    assert code == 0 or frame["status"] == "ok"
+    assert_others_complete(records, stems[0])
+
+
+def test_unknown_category_in_simple_layout(model_dir, nocs_frames, tmp_path):
+    stem = (nocs_frames / "test_list.txt").read_text().split()[0]
+    simple = tmp_path / "capture"
+    make_simple_layout(nocs_frames, simple, stem)
+    labels = json.loads((simple / "labels.json").read_text())
+    first = sorted(labels)[0]
+    labels[first] = "teapot"
+    (simple / "labels.json").write_text(json.dumps(labels))
+    code, records = run_and_read(model_dir, simple, tmp_path)
+    (record,) = records
+    teapot = next(o for o in record["objects"] if o["instance_id"] == int(first))
+    assert teapot["status"] == "error" and "teapot" in teapot["error"]
+    others = [o for o in record["objects"] if o["instance_id"] != int(first)]
+    assert others and all(o["status"] == "ok" for o in others)
+    assert code == 0 and record["status"] == "ok"
+
+
+def test_frames_of_different_sizes(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    depth = cv2.imread(str(root / f"{stems[3]}_depth.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(root / f"{stems[3]}_depth.png"), cv2.resize(depth, (320, 240), interpolation=cv2.INTER_NEAREST))
+    code, records = run_and_read(model_dir, root, tmp_path)
+    bad = next(r for r in records if r["frame"] == stems[3])
+    assert code == 1 and bad["status"] == "error" and "size" in bad["error"].lower()
+    assert_others_complete(records, stems[3])
+
+
+def test_object_at_image_border_is_processed(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    stem = stems[0]
+    for suffix in ("_color.png", "_depth.png", "_mask.png"):
+        path = root / f"{stem}{suffix}"
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        shifted = np.zeros_like(image) if suffix != "_mask.png" else np.full_like(image, 255)
+        mask = cv2.imread(str(root / f"{stem}_mask.png"))[:, :, 2]
+        ys, xs = np.nonzero(mask != 255)
+        dx = 639 - xs.max()  # push the right-most object against the right border
+        shifted[:, dx:] = image[:, : image.shape[1] - dx]
+        cv2.imwrite(str(path), shifted)
+    with open(root / f"{stem}_label.pkl", "rb") as handle:
+        label = pickle.load(handle)
+    label["bboxes"] = np.asarray(label["bboxes"]).copy()
+    label["bboxes"][:, [1, 3]] = np.clip(label["bboxes"][:, [1, 3]] + dx, 0, 640)
+    with open(root / f"{stem}_label.pkl", "wb") as handle:
+        pickle.dump(label, handle)
+    code, records = run_and_read(model_dir, root, tmp_path)
+    frame = next(r for r in records if r["frame"] == stem)
+    assert frame["status"] == "ok"
+    assert any(o["status"] == "ok" and o["bbox"][3] >= 639 for o in frame["objects"])
+
+
+def test_strict_stops_at_first_failure(model_dir, nocs_frames, tmp_path):
+    root, stems = copy_frames(nocs_frames, tmp_path)
+    (root / f"{stems[0]}_depth.png").unlink()
+    code, records = run_and_read(model_dir, root, tmp_path, "--strict")
+    assert code == 1 and len(records) == 1 and records[0]["status"] == "error"
+
+
+def test_usage_errors_and_bad_model_dir(model_dir, nocs_frames, tmp_path, capsys):
+    assert run_main(["--images", str(tmp_path / "nothing"), "--model", str(model_dir), "--no-progress"]) == 2
+    broken = tmp_path / "broken_model"
+    shutil.copytree(model_dir, broken)
+    (broken / "encoder.onnx").write_bytes(b"\0" * 100)
+    assert run_main(["--images", str(nocs_frames), "--model", str(broken), "--out", str(tmp_path / "o"),
+                     "--no-progress"]) == 2
+    assert "encoder.onnx" in capsys.readouterr().err
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--intrinsics", "1,2,3",
+                     "--no-progress"]) == 2
+    out = tmp_path / "o3"
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--no-progress"]) == 0
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--no-progress"]) == 2
+    assert len(read_jsonl(out / "poses.jsonl")) == 4  # the earlier run's output was not clobbered
