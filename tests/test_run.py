@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from mempose.data.frames import read_nocs_frame
+from mempose.data.frames import read_nocs_frame, read_simple_frame
 from mempose.data.preprocess import instance_inputs
 from mempose.data.synth import main as synth_main
 from mempose.eval.cli import main as eval_main
@@ -49,10 +49,10 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in lines]
 
 
-def torch_poses(checkpoint: Path, root: Path, stem: str, seed: int = 0) -> dict[int, dict[str, np.ndarray]]:
+def torch_poses(checkpoint: Path, root: Path, stem: str, seed: int = 0, frame=None) -> dict[int, dict[str, np.ndarray]]:
     """What the torch model predicts for a frame given the same preprocessing (same sampling seed)."""
     model = MemPose.from_checkpoint(checkpoint)
-    frame = read_nocs_frame(root, stem)
+    frame = frame if frame is not None else read_nocs_frame(root, stem)
     rng = np.random.default_rng((seed, zlib.crc32(stem.encode())))
     prepared = [(inst, instance_inputs(frame.rgb, frame.depth_m, frame.mask_of(inst), inst.bbox, frame.intrinsics,
                                        rng=rng)) for inst in frame.instances]
@@ -126,6 +126,26 @@ def test_simple_layout_gives_the_same_poses(model_dir, nocs_frames, tmp_path):
     (record,) = read_jsonl(out / "poses.jsonl")
     assert record["status"] == "ok" and record["frame"] == "000000"
     assert all(o["status"] == "ok" for o in record["objects"]) and record["objects"]
+    expected = torch_poses(model_dir.parent / "tiny.pt", simple, "000000",
+                           frame=read_simple_frame(simple, "000000"))
+    for obj in record["objects"]:
+        ref = expected[obj["instance_id"]]
+        assert np.abs(np.array(obj["R"]) - ref["rotation"]).max() < 1e-4
+        assert np.abs(np.array(obj["t"]) - ref["translation"]).max() < 1e-4
+        assert np.abs(np.array(obj["size"]) - ref["size"]).max() < 1e-4
+
+
+def test_nan_depth_in_simple_layout(model_dir, nocs_frames, tmp_path):
+    stem = (nocs_frames / "test_list.txt").read_text().split()[0]
+    simple = tmp_path / "capture"
+    make_simple_layout(nocs_frames, simple, stem)
+    shutil.copy(simple / "color" / "000000.png", simple / "color" / "000001.png")
+    shutil.copy(simple / "masks" / "000000.png", simple / "masks" / "000001.png")
+    cv2.imwrite(str(simple / "depth" / "000001.tiff"), np.full((480, 640), np.nan, np.float32))
+    code, records = run_and_read(model_dir, simple, tmp_path)
+    bad = next(r for r in records if r["frame"] == "000001")
+    assert code == 1 and bad["status"] == "error" and "nan" in bad["error"].lower()
+    assert_others_complete(records, "000001")
 
 
 def test_update_memory_and_save_memory(model_dir, nocs_frames, tmp_path):
