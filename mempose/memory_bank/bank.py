@@ -41,17 +41,17 @@ order. The mode and the random generator are runtime choices and are not stored.
 
 from __future__ import annotations
 
-import contextlib
 import copy as _copy
 import hashlib
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from mempose.atomic import atomic_write
 
 __all__ = [
     "FORMAT_VERSION",
@@ -432,25 +432,13 @@ class MemoryBank:
         a partial one, and if anything fails the old file stays as it was and the temporary file is
         removed.
         """
-        target = Path(path)
         meta_json = json.dumps(self.metadata(), sort_keys=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                # A file object, not a name: np.savez would append ".npz" to a name.
-                np.savez(handle, bank=self._bank, fill=self._fill, fifo_ptr=self._fifo_ptr,
-                         metadata=np.array(meta_json))
-                handle.flush()
-                os.fsync(handle.fileno())
-            # mkstemp creates 0600; keep an existing file's permissions, else the usual 0644.
-            file_mode = target.stat().st_mode & 0o777 if target.exists() else 0o644
-            os.chmod(tmp_name, file_mode)
-            os.replace(tmp_name, target)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp_name)
-            raise
-        _fsync_directory(target.parent)
+
+        def write(handle) -> None:
+            # A file object, not a name: np.savez would append ".npz" to a name.
+            np.savez(handle, bank=self._bank, fill=self._fill, fifo_ptr=self._fifo_ptr, metadata=np.array(meta_json))
+
+        atomic_write(path, write)
 
     @classmethod
     def load(
@@ -549,17 +537,3 @@ def _read_npz(source: Path) -> Dict[str, np.ndarray]:
         except Exception as err:
             raise MemoryBankError(f"corrupt npz archive (truncated or damaged?): {type(err).__name__}: {err}",
                                   source) from err
-
-
-def _fsync_directory(directory: Path) -> None:
-    """Make the rename durable where the platform allows opening a directory (POSIX)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mempose.atomic import atomic_write_bytes
+
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "mempose-model"
 MANIFEST_VERSION = 1
@@ -111,13 +113,7 @@ def write_manifest(directory: str | os.PathLike, data: dict[str, Any]) -> Path:
         files[name] = {"sha256": sha256_of(target), "bytes": target.stat().st_size}
     data = {**data, "files": files}
     path = directory / MANIFEST_NAME
-    tmp = path.with_name(f".{MANIFEST_NAME}.tmp")
-    with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=2, sort_keys=False)
-        handle.write("\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
     return path
 
 

@@ -18,7 +18,6 @@ import json
 import os
 import pickle
 import sys
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mempose.atomic import atomic_write_bytes
 from mempose.data.frames import (
     Frame,
     FrameError,
@@ -63,21 +63,6 @@ def read_camera_file(path: str) -> Intrinsics:
         raise UsageError(f"{path}: camera file not found") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{path}: camera file must be JSON with fx, fy, cx, cy ({exc})") from None
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def pose_matrix(rotation: np.ndarray, translation: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -228,7 +213,7 @@ class Runner:
                 record.update(status="error", error=f"no object could be processed: {failed[0]['error']}")
             elif not objects:
                 record.update(status="error", error="no object instances in this frame")
-            write_atomic(self.out_dir / "results" / f"results_{index:06d}.pkl",
+            atomic_write_bytes(self.out_dir / "results" / f"results_{index:06d}.pkl",
                          pickle.dumps(results_record(frame, objects, self.session.categories)))
             if self.vis:
                 self.draw(frame, objects, name)
@@ -263,7 +248,7 @@ class Runner:
         target = self.out_dir / "vis" / (name.replace("/", "__") + ".png")
         ok, encoded = cv2.imencode(".png", image)
         if ok:
-            write_atomic(target, encoded.tobytes())
+            atomic_write_bytes(target, encoded.tobytes())
 
     def summary(self, seconds: float) -> dict[str, Any]:
         ok_frames = self.counts["frames"] - self.counts["frames_failed"]
@@ -350,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         session.bank.save(args.save_memory)
     summary = runner.summary(time.perf_counter() - start)
     summary.update(interrupted=interrupted, model=str(args.model), memory_mode=session.memory_mode)
-    write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2).encode())
+    atomic_write_bytes(out_dir / "summary.json", json.dumps(summary, indent=2).encode())
     print(f"frames {summary['frames']} (failed {summary['frames_failed']}), objects {summary['objects']} "
           f"(failed {summary['objects_failed']}), {summary['fps']:.2f} FPS")
     print("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in summary["median_ms"].items() if v is not None))
