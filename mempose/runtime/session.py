@@ -23,7 +23,6 @@ from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
 
-STAGES = ("fps", "encoder", "memory_update", "memory_read", "pose_head")
 
 
 @dataclass

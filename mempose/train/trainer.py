@@ -234,7 +234,7 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         optimizer.step()
         scheduler.step()
         for key, value in {"total": total, **terms}.items():
-            running[key] = running.get(key, 0.0) + float(value)
+            running[key] = running.get(key, 0.0) + float(value.detach())
         done = iteration + 1
         if done % settings.log_every == 0 or done == settings.iters:
             steps = settings.log_every if done % settings.log_every == 0 else done % settings.log_every
