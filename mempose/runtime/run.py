@@ -220,6 +220,8 @@ class Runner:
             timing["postprocess"] = (time.perf_counter() - post) * 1e3
         except (FrameError, InstanceError, OSError, ValueError) as exc:
             record.update(status="error", error=str(exc))
+        except Exception as exc:  # e.g. an onnxruntime failure: record it and go on with the next frame
+            record.update(status="error", error=f"{name}: {type(exc).__name__}: {exc}")
         record["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
         self.frame_seconds.append(time.perf_counter() - start)
         self.counts["frames"] += 1
