@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         "first_pose_s": first_pose_seconds(report.out_dir, args.threads),
     }
     result["onnx_speedup_vs_torch"] = result["torch_ms_per_object"] / result["onnx_fp32_ms_per_object"]
-    print(f"| preset | K | torch ms/object | ONNX fp32 ms/object | speed-up | ms/frame | first pose s | GEMM GFLOP/s |")
+    print("| preset | K | torch ms/object | ONNX fp32 ms/object | speed-up | ms/frame | first pose s | GEMM GFLOP/s |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     print(f"| {result['preset']} | {k} | {result['torch_ms_per_object']:.1f} | {result['onnx_fp32_ms_per_object']:.1f} "
           f"| {result['onnx_speedup_vs_torch']:.2f}x | {result['ms_per_frame']:.1f} | {result['first_pose_s']:.2f} "

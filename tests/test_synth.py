@@ -37,7 +37,7 @@ def revolve_naive(profile, segments):
         pole_a, pole_b = profile[k][0] <= 1e-12, profile[k + 1][0] <= 1e-12
         if pole_a and pole_b:
             continue
-        quads, firsts, seconds = [], [], []
+        firsts, seconds = [], []
         for j in range(segments):
             jn = (j + 1) % segments
             if pole_a:

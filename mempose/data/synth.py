@@ -47,7 +47,6 @@ import numpy as np
 
 from mempose.data.shapes import (
     CATEGORIES,
-    CATEGORY_TO_CLASS_ID,
     GENERATOR_VERSION,
     ShapeInstance,
     instance_name,

@@ -16,7 +16,6 @@ which every rank applies with the same noise, so the banks stay identical on eve
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time

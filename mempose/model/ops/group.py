@@ -7,7 +7,6 @@ and never with respect to the integer indices.
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 __all__ = ["gather_points", "gather_points_naive", "group_points", "group_points_naive"]
