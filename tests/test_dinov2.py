@@ -23,6 +23,7 @@ from mempose.model.dinov2 import (
     load_dinov2_vits14,
     make_synthetic_dinov2_state_dict,
 )
+from mempose.runtime.ort_env import open_session
 
 TOL = 1e-4  # dinov2_compat.md section 4: honest float32 differences stay below ~6e-6
 
@@ -526,8 +527,7 @@ def _export(module: nn.Module, example: torch.Tensor) -> bytes:
 
 def test_onnx_export_baked_224_has_no_resize():
     import onnx
-    import onnxruntime as ort
-
+    
     # Two blocks: the graph of every block is the same, so depth does not change what is checked.
     net = _small_model(seed=15)
     net.bake_pos_embed(224, 224)
@@ -535,7 +535,7 @@ def test_onnx_export_baked_224_has_no_resize():
     blob = _export(wrapper, _images(1, 224, 224))
     ops = {node.op_type for node in onnx.load_from_string(blob).graph.node}
     assert "Resize" not in ops
-    session = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+    session = open_session(blob)
     for batch in (1, 2):
         images = _images(batch, 224, 224, seed=20 + batch)
         (got,) = session.run(None, {"images": images.numpy()})
@@ -547,14 +547,13 @@ def test_onnx_export_baked_224_has_no_resize():
 
 def test_onnx_export_unbaked_uses_resize_and_matches():
     import onnx
-    import onnxruntime as ort
-
+    
     net = DinoVisionTransformer(depth=1)
     net.load_state_dict(make_synthetic_dinov2_state_dict(seed=8, depth=1))
     wrapper = _PrenormTokens(net.eval()).eval()
     blob = _export(wrapper, _images(1, 224, 224))
     assert "Resize" in {node.op_type for node in onnx.load_from_string(blob).graph.node}
-    session = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+    session = open_session(blob)
     images = _images(2, 224, 224, seed=9)
     (got,) = session.run(None, {"images": images.numpy()})
     with torch.no_grad():

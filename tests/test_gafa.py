@@ -18,6 +18,7 @@ from mempose.model.gafa import (
     _gather_rows,
     _knn_indices,
 )
+from mempose.runtime.ort_env import open_session
 
 
 def _randomise_bn_stats(module: nn.Module, seed: int) -> None:
@@ -256,8 +257,7 @@ def _export_and_check(module: nn.Module, inputs, path) -> None:
             output_names=["out_feats"],
             dynamic_axes={name: {0: "batch"} for name in (*names, "out_feats")},
         )
-    ort = pytest.importorskip("onnxruntime")
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = open_session(str(path))
     for batch in (1, 2):
         sliced = [t[:batch] for t in inputs]
         with torch.no_grad():

@@ -5,11 +5,11 @@ from __future__ import annotations
 import io
 
 import numpy as np
-import onnxruntime as ort
 import torch
 from torch import nn
 
 from mempose.model.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor, SelfAttentionBlock
+from mempose.runtime.ort_env import open_session
 
 NUM_KPTS = 96
 
@@ -32,7 +32,7 @@ def _onnx_session(module: nn.Module, inputs: tuple, input_names: list, output_na
         module, inputs, buffer, dynamo=False, opset_version=17,
         input_names=input_names, output_names=output_names, dynamic_axes=dynamic,
     )
-    return ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+    return open_session(buffer.getvalue())
 
 
 def _check_onnx(module: nn.Module, export_inputs: tuple, run_inputs: tuple, input_names, output_names):

@@ -7,7 +7,6 @@ import math
 import warnings
 
 import numpy as np
-import pytest
 import torch
 
 from mempose.model.keypoints import (
@@ -16,6 +15,7 @@ from mempose.model.keypoints import (
     InstanceAdaptiveKeypointDetector,
     cosine_heatmap,
 )
+from mempose.runtime.ort_env import open_session
 
 # A CPU-sized preset for the behavioural tests; ONNX tests use the AG-Pose sizes.
 SMALL = dict(d_model=32, num_keypoints=8, num_blocks=2, num_heads=4, ffn_dim=48)
@@ -292,8 +292,7 @@ def _export(module: torch.nn.Module, args: tuple, input_names, output_names, pat
 
 
 def _ort_session(path):
-    ort = pytest.importorskip("onnxruntime")
-    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return open_session(str(path))
 
 
 def _realistic_point_feats(batch: int, num_points: int, d_model: int, gen: torch.Generator) -> torch.Tensor:

@@ -4,11 +4,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
 from mempose.model.memory import CategoryMemory, gumbel_from_uniform
+from mempose.runtime.ort_env import open_session
 
 
 def small_memory(strategy: str = "merge", length: int = 3, dim: int = 2, cats: int = 2, **kw) -> CategoryMemory:
@@ -234,7 +234,7 @@ def test_read_seam_exports_to_onnx(tmp_path):
     torch.onnx.export(ReadSeam(mem), (glob, rows), str(path), dynamo=False, opset_version=17,
                       input_names=["global_feats", "memory_rows"], output_names=["aug_feats"],
                       dynamic_axes={"global_feats": {0: "B"}, "memory_rows": {0: "B"}, "aug_feats": {0: "B"}})
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sess = open_session(str(path))
     for b in (1, 3):
         g, r = torch.randn(b, 96, 32), torch.randn(b, 96, 32)
         (onnx_out,) = sess.run(None, {"global_feats": g.numpy(), "memory_rows": r.numpy()})

@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
@@ -25,6 +24,7 @@ from mempose.memory_bank import (
     gumbel_from_uniform,
 )
 from mempose.model.memory import CategoryMemory
+from mempose.runtime.ort_env import open_session
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -235,7 +235,7 @@ def test_step_matches_torch_forward_with_onnx_read(tmp_path):
     torch.onnx.export(ReadSeam(mem), (torch.randn(2, M, C), torch.randn(2, L, C)), str(path), dynamo=False,
                       opset_version=17, input_names=["global_feats", "memory_rows"], output_names=["aug_feats"],
                       dynamic_axes={"global_feats": {0: "B"}, "memory_rows": {0: "B"}, "aug_feats": {0: "B"}})
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sess = open_session(str(path))
     mem.eval()  # export restores the wrapper's (training) mode on every submodule
 
     mem.set_inference_mode("update")

@@ -3,7 +3,6 @@
 import io
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
@@ -15,6 +14,7 @@ from mempose.model.ops.group import (
     group_points_naive,
 )
 from mempose.model.ops.knn import pairwise_sq_dists
+from mempose.runtime.ort_env import open_session
 
 
 def _line(xs):
@@ -129,7 +129,7 @@ def test_onnx_export_matches_torch():
         input_names=names[:2], output_names=names[2:],
         dynamic_axes={n: {0: "batch"} for n in names},
     )
-    session = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    session = open_session(buf.getvalue())
     for batch in (1, 2):
         feeds = {"points": points[:batch].numpy(), "centre_idx": centre_idx[:batch].numpy()}
         outs = session.run(None, feeds)

@@ -3,7 +3,6 @@
 import io
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
@@ -19,6 +18,7 @@ from mempose.model.ops.knn import (
     three_nn,
     three_nn_naive,
 )
+from mempose.runtime.ort_env import open_session
 
 
 def _line(xs):
@@ -124,7 +124,7 @@ def test_onnx_export_matches_torch():
         input_names=names[:3], output_names=names[3:],
         dynamic_axes={n: {0: "batch"} for n in names},
     )
-    session = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    session = open_session(buf.getvalue())
     for batch in (1, 2):
         feeds = {
             "query": query[:batch].numpy(),

@@ -6,7 +6,6 @@ import io
 import math
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 from torch import nn
@@ -17,6 +16,7 @@ from mempose.model.ops.rotation import (
     rotation_angle_deg,
     rotation_angle_deg_numpy,
 )
+from mempose.runtime.ort_env import open_session
 
 
 def _rot_z(deg: float) -> torch.Tensor:
@@ -114,7 +114,7 @@ def test_onnx_export_matches_torch():
         input_names=["rot6d"], output_names=["rotation"],
         dynamic_axes={"rot6d": {0: "batch"}, "rotation": {0: "batch"}},
     )
-    session = ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+    session = open_session(buffer.getvalue())
     rot6d = torch.randn(5, 6)  # a different batch size than at export time
     (ort_out,) = session.run(None, {"rot6d": rot6d.numpy()})
     np.testing.assert_allclose(ort_out, module(rot6d).numpy(), atol=1e-4, rtol=0)

@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from mempose.model.pixel_sampling import GridPixelSampler, bilinear_tap_table, sample_grid_at_pixels
+from mempose.runtime.ort_env import open_session
 
 IMAGE = 224
 CORNERS = [0, IMAGE - 1, (IMAGE - 1) * IMAGE, IMAGE * IMAGE - 1]
@@ -183,8 +184,7 @@ def test_dtype_and_errors():
 @pytest.mark.parametrize("grid_hw", [(16, 16), (28, 28)])
 def test_onnx_export_parity(grid_hw):
     import onnx
-    import onnxruntime as ort
-
+    
     sampler = GridPixelSampler(grid_hw, IMAGE).eval()
     cells = grid_hw[0] * grid_hw[1]
     buffer = io.BytesIO()
@@ -202,7 +202,7 @@ def test_onnx_export_parity(grid_hw):
         )
     ops = {node.op_type for node in onnx.load_from_string(buffer.getvalue()).graph.node}
     assert not ops & {"Resize", "GridSample", "Upsample"}
-    session = ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+    session = open_session(buffer.getvalue())
     for batch in (1, 2, 3):
         grid = torch.randn(batch, cells, 384, generator=torch.Generator().manual_seed(batch))
         choose = _choose(batch, 1024, seed=10 + batch)

@@ -4,12 +4,12 @@ import io
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
 
 from mempose.model.pointnet2 import PointNet2MSG
 from mempose.runtime.fps import fps_index_chain as numpy_fps_chain
+from mempose.runtime.ort_env import open_session
 
 # agpose_spec.md section 3, with the input width of every SharedMLP written out.
 SPEC_SA_MLPS = [[3, 16, 16, 32], [67, 32, 32, 64], [131, 64, 64, 128], [259, 128, 128, 256]]
@@ -168,7 +168,7 @@ def test_onnx_export_matches_torch(model, cloud_and_output):
     assert [i.name for i in graph.input] == names
     assert {node.domain for node in graph.node} <= {"", "ai.onnx"}, "no custom ops"
     assert not {"Loop", "If"} & {node.op_type for node in graph.node}
-    session = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    session = open_session(buf.getvalue())
     for batch in (1, 2):
         feeds = {"points": pts[:batch]}
         feeds.update({n: idx[:batch].numpy() for n, idx in zip(names[1:], chain)})

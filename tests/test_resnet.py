@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
 import torch.nn as nn
@@ -24,6 +23,7 @@ from mempose.model.resnet import (
     load_resnet18_imagenet,
     make_synthetic_resnet18_state_dict,
 )
+from mempose.runtime.ort_env import open_session
 
 # torchvision.models.resnet18().state_dict(), written out by hand: name and shape, in order.
 TORCHVISION_RESNET18_ENTRIES = [
@@ -260,11 +260,7 @@ def onnx_parity(
     )
     model = onnx.load(str(path))
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    # Spinning ORT threads would steal the two cores from the torch tests that follow.
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    session = open_session(path)
     worst = 0.0
     for batch in check_batches:
         feed = inputs if batch is None else inputs.repeat(math.ceil(batch / inputs.shape[0]), 1, 1, 1)[:batch]

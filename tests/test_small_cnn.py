@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
 import torch.nn as nn
 
 from mempose.model.small_cnn import SmallCNN
+from mempose.runtime.ort_env import open_session
 
 
 @pytest.fixture(autouse=True)
@@ -184,10 +184,7 @@ def test_onnx_export_and_onnxruntime_parity(tmp_path, out_channels, widths):
     )
     graph = onnx.load(str(path)).graph
     assert graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    session = open_session(path)
     for feed in (images, torch.randn(3, 3, 224, 224)):  # export batch, then another batch size
         with torch.no_grad():
             expected = model(feed).numpy()

@@ -22,6 +22,7 @@ import onnxruntime as ort
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
+from mempose.runtime.ort_env import open_session
 
 
 
@@ -37,18 +38,6 @@ class PoseBatch:
     timing_ms: dict[str, float] = field(default_factory=dict)
 
 
-def make_session_options(threads: int | None) -> ort.SessionOptions:
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3
-    if threads:
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-    # Sessions run one after another: spinning worker threads would only steal the next one's cores.
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return options
-
-
 class PoseSession:
     """Run an exported MemPose model directory on CPU.
 
@@ -56,7 +45,8 @@ class PoseSession:
         model_dir: directory written by ``mempose-export``.
         memory_mode: ``frozen`` (paper default: the bank never changes) or ``update`` (update before
             read, as in training).
-        threads: intra-op threads per session (None: onnxruntime's default).
+        threads: threads of the process-wide onnxruntime pool (None: one per physical core); fixed
+            by the first session of the process, see :mod:`mempose.runtime.ort_env`.
         check_hashes: verify every file's sha256 against the manifest (on by default).
         seed: seed of the noise generator used by the memory update when no noise is passed.
     """
@@ -74,12 +64,11 @@ class PoseSession:
         self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
         self.model_dir = Path(model_dir)
         self.memory_mode = memory_mode
-        options = make_session_options(threads)
         self.sessions: dict[str, ort.InferenceSession] = {}
         for name in GRAPH_NAMES:
             path = self.manifest.path(self.manifest.graph(name).file)
             try:
-                self.sessions[name] = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+                self.sessions[name] = open_session(path, threads)
             except Exception as exc:  # onnxruntime raises its own exception types
                 raise ManifestError(f"{path}: onnxruntime cannot load the graph ({type(exc).__name__}: {exc})") from exc
             self._check_io(name)

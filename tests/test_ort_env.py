@@ -1,0 +1,54 @@
+"""The process-wide onnxruntime pool: every session attaches to it, per-session pools are refused."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+
+def _run(code: str) -> str:
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+_GRAPH = """
+    import warnings
+    import numpy as np
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+    from mempose.runtime import ort_env
+    node = helper.make_node("Relu", ["x"], ["y"])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])])
+    blob = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
+    feed = {"x": np.array([-1.0, 2.0], np.float32)}
+"""
+
+
+def test_first_session_fixes_the_pool_and_later_sizes_warn():
+    out = _run(_GRAPH + """
+    assert ort_env.global_pool_threads() is None
+    first = ort_env.open_session(blob, threads=1)
+    assert ort_env.global_pool_threads() == 1
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        second = ort_env.open_session(blob, threads=2)
+    assert any("already has 1 threads" in str(w.message) for w in caught), caught
+    assert ort_env.global_pool_threads() == 1
+    print(first.run(None, feed)[0].tolist(), second.run(None, feed)[0].tolist())
+    """)
+    assert out.strip() == "[0.0, 2.0] [0.0, 2.0]"
+
+
+def test_a_direct_per_session_pool_is_refused_once_the_global_pool_exists():
+    # The onnxruntime rule that makes open_session the only door for sessions in mempose.
+    out = _run(_GRAPH + """
+    ort_env.open_session(blob)
+    try:
+        ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        print("refused:", "use_per_session_threads must be false" in str(exc))
+    """)
+    assert out.strip().splitlines()[-1] == "refused: True"
