@@ -18,7 +18,7 @@ Shape conventions (channels-last at every module boundary):
 
 AG-Pose writes the BN-carrying MLPs as ``Conv1d(kernel_size=1)`` on ``(B, C, M)``.
 Here they are ``nn.Linear`` on ``(B, M, C)`` followed by
-:class:`ChannelsLastBatchNorm1d`, which runs ``BatchNorm1d`` on a transposed view:
+:class:`ChannelsLastBatchNorm1d`, which runs ``BatchNorm1d`` on a (B*L, C) view:
 a 1x1 Conv1d is the same affine map, and the BN statistics are taken over the
 same (B, M) positions per channel, so the two are numerically identical (only
 the weight tensor shape differs: (C_out, C_in) instead of (C_out, C_in, 1)).
@@ -37,6 +37,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from mempose.model.ops.group import group_points
+from mempose.model.ops.knn import knn, pairwise_sq_dists
+
 __all__ = ["ChannelsLastBatchNorm1d", "GAFABlock", "GeometricAwareFeatureAggregation"]
 
 # Per-vector norm clamp used by torch.nn.functional.cosine_similarity.
@@ -51,24 +54,24 @@ class ChannelsLastBatchNorm1d(nn.BatchNorm1d):
     """
 
     def forward(self, x: Tensor) -> Tensor:  # (B, L, C) -> (B, L, C)
-        return super().forward(x.transpose(1, 2)).transpose(1, 2)
+        # BatchNorm1d on (B*L, C) takes the same per-channel statistics as on (B, C, L), without
+        # the two transposes (copies in an exported graph).
+        return super().forward(x.reshape(-1, x.shape[-1])).reshape(x.shape)
 
 
-def _knn_indices(query_xyz: Tensor, points: Tensor, k: int) -> Tensor:
+def _knn_indices(query_xyz: Tensor, points: Tensor, k: int, sq_dists: Tensor | None = None) -> Tensor:
     """Indices of the k nearest points (Euclidean) to each query, nearest first.
 
     Args:
         query_xyz: (B, M, 3).
         points: (B, N, 3).
         k: neighbours per query (static, k <= N).
+        sq_dists: optional (B, M, N) :func:`pairwise_sq_dists` of the same pair, shared by blocks.
 
     Returns:
         (B, M, k) int64 indices into the N axis.
     """
-    # Explicit differences instead of |a|^2 - 2ab + |b|^2: no cancellation, and
-    # (B, M, N, 3) is small at M=96, N=1024.
-    sq_dist = (query_xyz.unsqueeze(2) - points.unsqueeze(1)).square().sum(-1)  # (B, M, N)
-    return sq_dist.topk(k, dim=-1, largest=False, sorted=True).indices
+    return knn(query_xyz, points, k, sq_dists=sq_dists)[1]
 
 
 def _gather_rows(values: Tensor, idx: Tensor) -> Tensor:
@@ -81,10 +84,7 @@ def _gather_rows(values: Tensor, idx: Tensor) -> Tensor:
     Returns:
         (B, M, k, D) with ``out[b, m, j] = values[b, idx[b, m, j]]``.
     """
-    num_kpts, k = idx.shape[1], idx.shape[2]
-    flat_idx = idx.reshape(idx.shape[0], num_kpts * k, 1).expand(-1, -1, values.shape[-1])
-    picked = torch.gather(values, 1, flat_idx)  # (B, M*k, D)
-    return picked.reshape(idx.shape[0], num_kpts, k, values.shape[-1])
+    return group_points(values, idx)
 
 
 def _pos_mlp(d_model: int, hidden: int) -> nn.Sequential:
@@ -141,7 +141,8 @@ class GAFABlock(nn.Module):
             nn.Linear(d_model, d_model),
         )
 
-    def forward(self, kpt_feats: Tensor, keypoints: Tensor, point_feats: Tensor, points: Tensor) -> Tensor:
+    def forward(self, kpt_feats: Tensor, keypoints: Tensor, point_feats: Tensor, points: Tensor,
+                sq_dists: Tensor | None = None) -> Tensor:
         """
         Args:
             kpt_feats: (B, M, C) keypoint features.
@@ -149,18 +150,17 @@ class GAFABlock(nn.Module):
                 *detached*; detaching is the caller's job, not done here.
             point_feats: (B, N, C) fused point features (not updated by GAFA).
             points: (B, N, 3) points, same frame as ``keypoints``.
+            sq_dists: optional (B, M, N) keypoint-to-point squared distances (computed when None).
 
         Returns:
             (B, M, C) refined keypoint features.
         """
         # 1. local kNN aggregation
-        knn_idx = _knn_indices(keypoints, points, self.k)  # (B, M, k)
+        knn_idx = _knn_indices(keypoints, points, self.k, sq_dists)  # (B, M, k)
         nbr_xyz = _gather_rows(points, knn_idx)  # (B, M, k, 3)
-        nbr_feats = _gather_rows(point_feats, knn_idx)  # (B, M, k, C)
 
         query = self.query_mlp(kpt_feats)  # (B, M, C)
-        nbr_pos = self.nbr_pos_mlp(keypoints.unsqueeze(2) - nbr_xyz)  # (B, M, k, C)
-        nbr_feats = self.nbr_feat_mlp(torch.cat([nbr_feats, nbr_pos], dim=-1))  # (B, M, k, C)
+        nbr_feats = self._neighbour_feats(point_feats, knn_idx, keypoints.unsqueeze(2) - nbr_xyz)  # (B, M, k, C)
 
         cosine = (
             F.normalize(query, dim=-1, eps=COSINE_EPS).unsqueeze(2)
@@ -172,14 +172,46 @@ class GAFABlock(nn.Module):
 
         # 2. global aggregation over keypoints
         abs_pos = self.kpt_abs_pos_mlp(keypoints)  # (B, M, C)
-        pair_offsets = keypoints.unsqueeze(2) - keypoints.unsqueeze(1)  # (B, M, M, 3): K_i - K_j
-        rel_pos = self.kpt_rel_pos_mlp(pair_offsets).mean(dim=2)  # mean over j -> (B, M, C)
+        rel_pos = self._mean_pair_encoding(keypoints)  # (B, M, C)
         global_feat = feats.mean(dim=1, keepdim=True).expand_as(feats)  # (B, M, C)
         fused = self.fuse_mlp(torch.cat([feats, global_feat, abs_pos + rel_pos], dim=-1))
         feats = F.relu(fused + feats)
 
         # 3. output MLP
         return F.relu(feats + self.out_mlp(feats))
+
+    def _neighbour_feats(self, point_feats: Tensor, knn_idx: Tensor, nbr_offsets: Tensor) -> Tensor:
+        """``nbr_feat_mlp(cat([gathered point feats, nbr_pos_mlp(offsets)]))``, reassociated.
+
+        The first Linear of ``nbr_feat_mlp`` splits as ``W_f f + W_p p + b``. A row-wise linear map
+        commutes with picking rows, so ``W_f`` runs on the N points once instead of on the M*k
+        gathered copies (1.5-3x more rows at k = 16-32). ``p`` is the output of ``nbr_pos_mlp``, which
+        ends in a Linear ``W_3 h + b_3``, so ``W_p p = (W_p W_3) h + W_p b_3``: one (C x C) product
+        of weights instead of a matmul over M*k rows. Same function, same parameters.
+
+        Shapes: point_feats (B, N, C), knn_idx (B, M, k), nbr_offsets (B, M, k, 3) keypoint - neighbour.
+        """
+        first, relu, last = self.nbr_feat_mlp
+        width = point_feats.shape[-1]
+        feat_weight, pos_weight = first.weight[:, :width], first.weight[:, width:]
+        pos_last = self.nbr_pos_mlp[-1]
+        pos_hidden = self.nbr_pos_mlp[:-1](nbr_offsets)  # (B, M, k, C): nbr_pos_mlp before its last Linear
+        pos_part = F.linear(pos_hidden, pos_weight @ pos_last.weight, pos_weight @ pos_last.bias + first.bias)
+        feat_part = _gather_rows(F.linear(point_feats, feat_weight), knn_idx)
+        return last(relu(feat_part + pos_part))
+
+    def _mean_pair_encoding(self, keypoints: Tensor) -> Tensor:
+        """``kpt_rel_pos_mlp(K_i - K_j)`` averaged over j, computed without the (M*M, C) last layer.
+
+        The MLP ends in a Linear, and the mean over j commutes with it, so it runs on M rows instead
+        of M*M (the largest matmul of the block otherwise). The first Linear on ``K_i - K_j`` is
+        ``(W K_i + b) - W K_j``: a broadcast difference of per-keypoint projections. keypoints
+        (B, M, 3) -> (B, M, C).
+        """
+        first, relu1, second, relu2, last = self.kpt_rel_pos_mlp
+        proj = F.linear(keypoints, first.weight)  # (B, M, hidden)
+        hidden = relu1((proj + first.bias).unsqueeze(2) - proj.unsqueeze(1))  # (B, M, M, hidden): pair (i, j)
+        return last(relu2(second(hidden)).mean(dim=2))
 
 
 class GeometricAwareFeatureAggregation(nn.Module):
@@ -217,6 +249,8 @@ class GeometricAwareFeatureAggregation(nn.Module):
         Returns:
             (B, M, C) aggregated keypoint features.
         """
+        # Every block searches the same keypoints among the same points: one distance matrix.
+        sq_dists = pairwise_sq_dists(keypoints.detach(), points.detach())  # (B, M, N)
         for block in self.blocks:
-            kpt_feats = block(kpt_feats, keypoints, point_feats, points)
+            kpt_feats = block(kpt_feats, keypoints, point_feats, points, sq_dists)
         return kpt_feats

@@ -57,19 +57,22 @@ def _check_npoint(npoint: int) -> int:
 def _fps_numpy(points64: np.ndarray, npoint: int) -> np.ndarray:
     """Batched canonical FPS. points64 (B, N, 3) float64 -> (B, npoint) int64, sorted."""
     batch, num_points, _ = points64.shape
-    # Separate contiguous coordinate planes: each step then reads three (B, N) arrays.
-    xs, ys, zs = (np.ascontiguousarray(points64[..., k]) for k in range(3))
+    # Coordinate planes (3, B, N) and preallocated buffers: each step is six NumPy calls, which
+    # matters because the 960 steps of the chain are dominated by per-call overhead.
+    planes = np.ascontiguousarray(points64.transpose(2, 0, 1))
+    diff = np.empty_like(planes)
+    sq = np.empty((batch, num_points))
     rows = np.arange(batch)
     min_sq = np.full((batch, num_points), np.inf)
     selected = np.zeros((batch, npoint), dtype=np.int64)
     current = np.zeros(batch, dtype=np.int64)
     for step in range(1, npoint):
-        dx = xs - xs[rows, current][:, None]
-        dy = ys - ys[rows, current][:, None]
-        dz = zs - zs[rows, current][:, None]
-        sq = dx * dx + dy * dy + dz * dz
+        np.subtract(planes, planes[:, rows, current][:, :, None], out=diff)
+        np.multiply(diff, diff, out=diff)
+        np.add(diff[0], diff[1], out=sq)  # (dx*dx + dy*dy) + dz*dz, the canonical order
+        np.add(sq, diff[2], out=sq)
         np.minimum(min_sq, sq, out=min_sq)
-        current = np.argmax(min_sq, axis=1)
+        current = min_sq.argmax(axis=1)
         selected[:, step] = current
     selected.sort(axis=1)
     return selected

@@ -52,11 +52,13 @@ def ball_query(
         raise ValueError(f"nsample={nsample} exceeds the number of points N={num_points}")
     if sq_dists is None:
         sq_dists = pairwise_sq_dists(query_xyz.detach(), points_xyz.detach())
-    point_ids = torch.arange(num_points, device=sq_dists.device, dtype=torch.int64)
-    is_hit = sq_dists.detach() < radius * radius
+    # Keys in float32 (exact for N < 2**23): the mask-multiply and float TopK run about 1.8x faster
+    # in onnxruntime than an int64 Where + TopK on this (B, S, N) tensor, the layer's largest.
+    point_ids = torch.arange(num_points, device=sq_dists.device, dtype=torch.float32)
+    is_miss = (sq_dists.detach() >= radius * radius).to(torch.float32)
     # Misses are pushed behind every hit while keeping their own index order.
-    keys = torch.where(is_hit, point_ids, point_ids + num_points)
-    first_keys = keys.topk(nsample, dim=-1, largest=False, sorted=True).values  # (B, S, nsample)
+    keys = point_ids + is_miss * num_points
+    first_keys = keys.topk(nsample, dim=-1, largest=False, sorted=True).values.to(torch.int64)  # (B, S, nsample)
     first_hit = first_keys[..., :1]
     first_hit = torch.where(first_hit < num_points, first_hit, torch.zeros_like(first_hit))
     return torch.where(first_keys < num_points, first_keys, first_hit)
