@@ -1,33 +1,44 @@
 """Speed of torch eager vs the ONNX pipeline on the same inputs, measured in one process.
 
     python benchmarks/fps.py [--preset vits14|resnet18|tiny] [--checkpoint CKPT] [--objects K]
-                             [--frames F] [--threads T] [--json OUT]
+                             [--frames F] [--threads T] [--int8] [--openvino] [--json OUT]
 
-What each number includes (all on already-preprocessed inputs: crop, points and chosen pixels are
-made once up front, so image decoding and hole filling are *not* included; see mempose-run's summary
-for whole-frame FPS):
+Prints a markdown table and writes JSON. What every number includes:
 
-* random weights (no ``--checkpoint``) come with a full random memory bank, so the read runs.
-* ``torch_ms_per_object``: ``MemPose.forward`` in eval mode (frozen memory) on a batch of K objects,
-  including its in-torch FPS chain, divided by K.
-* ``onnx_fp32_ms_per_object``: ``PoseSession.predict`` (NumPy FPS chain, encoder, memory, read, pose
-  head) on the same K objects, divided by K. ``onnx_int8_ms_per_object`` is null: int8 export is not
-  built yet.
-* ``ms_per_frame``: the ONNX pipeline for one frame of K objects.
-* ``stages_ms``: median per stage of the ONNX pipeline for one frame.
-* ``gemm_gflops_ceiling``: a large fp32 matmul in NumPy measured in this run (the machine's ceiling).
-* ``first_pose_s``: a fresh Python process starting, importing the runtime, opening the sessions and
-  returning the first pose.
-
-Not measured yet (issue 6): counted FLOPs per object and the encoder's achieved GFLOP/s, int8, and
-OpenVINO.
-
-Contenders alternate frame by frame after warm-up, so machine noise hits both; compare ratios.
+* **Inputs.** Synthetic test frames rendered by ``mempose.data.synth`` (seed 100, held-out split),
+  read back from PNG files. Their objects are preprocessed once (crop, hole filling, point sampling)
+  and packed into batches of exactly K objects: the per-object contenders all see the same K-object
+  batches. Random weights (no ``--checkpoint``) come with a full random memory bank, so the memory
+  read really runs.
+* ``torch_ms_per_object``: ``MemPose.forward`` in eval mode (frozen memory), the reference, on a
+  K-object batch, including its torch FPS chain, divided by K. ``torch.set_num_threads(T)``.
+* ``onnx_fp32_ms_per_object`` / ``onnx_int8_ms_per_object`` / ``openvino_fp32_ms_per_object``:
+  ``PoseSession.predict`` on the same batch (NumPy FPS chain, encoder graph, memory, read graph,
+  pose-head graph), divided by K. int8 is null unless ``--int8`` (the export's ``--int8`` graphs);
+  OpenVINO is null unless ``--openvino`` and it is installed.
+* Contenders alternate batch by batch after 2 warm-up batches, with a 50 ms pause between calls:
+  onnxruntime's pool threads spin for a moment after a run and would otherwise slow whatever runs
+  next. Medians over F batches; ``*_spread_ms`` gives min and max.
+* ``ms_per_frame`` and ``stages_ms``: whole frames through ``mempose-run``'s own code path
+  (``Runner.process``: read the PNGs, preprocess every object, FPS, encoder, memory update, memory
+  read, pose head, postprocess = poses, results pickle and poses.jsonl line written and fsynced),
+  fp32, frozen memory; ``objects_per_frame`` says how many objects those frames hold.
+  ``stages_ms_update`` is the same with the updating memory (update before read);
+  ``memory_share_update`` = (memory update + read) / whole frame in that mode.
+* ``encoder_gflop_per_object``: MatMul/Gemm/Conv FLOPs of ``encoder.onnx`` counted from one real run
+  (``mempose.export.flops``); ``encoder_gflops_achieved`` = counted FLOPs of a K-object batch /
+  median encoder-stage time of that batch; ``gemm_gflops_ceiling`` = the best of a 2048^3 fp32
+  matmul in torch, NumPy and onnxruntime (constant B), measured in this run with T threads;
+  ``encoder_fraction_of_ceiling`` is their ratio.
+* ``first_pose_s``: a fresh ``python`` process: interpreter start, ``import`` of the runtime,
+  manifest and hash check, session creation, one preprocessed object and its pose, timed from
+  spawn until the child reports the pose.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import subprocess
 import sys
 import tempfile
@@ -37,18 +48,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mempose.export.exporter import export_model, random_valid_inputs
+from mempose.data.preprocess import instance_inputs, prepare_depth
+from mempose.export.exporter import export_model
+from mempose.export.flops import count_graph_flops
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
+from mempose.runtime.fps import fps_index_chain
+from mempose.runtime.ort_env import open_session
+from mempose.runtime.run import Runner, open_source
 from mempose.runtime.session import PoseSession
 
-
-def gemm_gflops(size: int = 2048, repeats: int = 5) -> float:
-    a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
-    b = np.random.default_rng(1).standard_normal((size, size), dtype=np.float32)
-    a @ b
-    best = min(_timed(lambda: a @ b) for _ in range(repeats))
-    return 2 * size**3 / best / 1e9
+PAUSE_S = 0.05  # lets onnxruntime's spinning pool threads go idle before the next contender
 
 
 def _timed(fn) -> float:
@@ -57,32 +67,119 @@ def _timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def first_pose_seconds(model_dir: Path, threads: int | None) -> float:
+def gemm_ceilings(threads: int, size: int = 2048, repeats: int = 5) -> dict[str, float]:
+    """fp32 GFLOP/s of one size^3 matmul (best of ``repeats``) in torch, NumPy and onnxruntime."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((size, size), dtype=np.float32)
+    b = rng.standard_normal((size, size), dtype=np.float32)
+    flop = 2 * size**3
+    out = {}
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    ta @ tb
+    out["torch"] = flop / min(_timed(lambda: ta @ tb) for _ in range(repeats)) / 1e9
+    a @ b
+    out["numpy"] = flop / min(_timed(lambda: a @ b) for _ in range(repeats)) / 1e9
+    node = helper.make_node("MatMul", ["a", "b"], ["c"])
+    graph = helper.make_graph([node], "gemm", [helper.make_tensor_value_info("a", TensorProto.FLOAT, [size, size])],
+                              [helper.make_tensor_value_info("c", TensorProto.FLOAT, [size, size])],
+                              initializer=[numpy_helper.from_array(b, "b")])
+    session = open_session(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString(),
+                           threads)
+    session.run(None, {"a": a})
+    time.sleep(PAUSE_S)
+    out["onnxruntime"] = flop / min(_timed(lambda: session.run(None, {"a": a})) for _ in range(repeats)) / 1e9
+    return out
+
+
+def first_pose_seconds(model_dir: Path, threads: int | None, sample: dict[str, np.ndarray]) -> float:
+    """Spawn -> first pose of a fresh process (imports, manifest + hashes, sessions, one predict)."""
+    arrays = Path(tempfile.mkdtemp(prefix="mempose_first_")) / "object.npz"
+    np.savez(arrays, **sample)
     code = (
-        "import numpy as np\n"
+        "import numpy as np, sys\n"
         "from mempose.runtime.session import PoseSession\n"
-        f"s=PoseSession({str(model_dir)!r}, threads={threads!r})\n"
-        "n=s.num_points; z=s.image_size\n"
-        "rng=np.random.default_rng(0)\n"
-        "pts=(rng.normal(size=(1,n,3))*0.05+[0,0,0.7]).astype(np.float32)\n"
-        "s.predict(rng.normal(size=(1,3,z,z)).astype(np.float32), pts, rng.integers(0,z*z,(1,n)), np.array([0]))\n"
+        f"s = PoseSession({str(model_dir)!r}, threads={threads!r})\n"
+        f"d = np.load({str(arrays)!r})\n"
+        "s.predict(d['rgb'], d['points'], d['choose_idx'], d['category'])\n"
+        "print('pose', flush=True)\n"
     )
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return time.perf_counter() - start  # interpreter start, imports, sessions, first pose
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = child.stdout.readline()
+    elapsed = time.perf_counter() - start
+    _, err = child.communicate()
+    if line.strip() != "pose":
+        raise RuntimeError(f"first-pose child failed: {err}")
+    return elapsed
+
+
+def synthetic_objects(data_dir: Path, frames: int, num_points: int, image_size: int,
+                      categories: list[str]) -> list[dict[str, np.ndarray]]:
+    """Preprocessed objects (one dict each) from rendered test frames, read back from disk."""
+    source = open_source(str(data_dir), "auto", None, None)
+    rng = np.random.default_rng(0)
+    objects = []
+    for name in source.names[:frames]:
+        frame = source.read(name)
+        depth = prepare_depth(frame.depth_m)
+        for inst in frame.instances:
+            try:
+                prepared = instance_inputs(frame.rgb, depth, frame.mask_of(inst), inst.bbox, frame.intrinsics,
+                                           num_points=num_points, image_size=image_size, rng=rng, fill_holes=False)
+            except ValueError:
+                continue  # too few valid pixels: mempose-run reports and skips such objects too
+            objects.append({"rgb": prepared["rgb"], "points": prepared["points"],
+                            "choose_idx": prepared["choose_idx"],
+                            "category": np.int64(categories.index(inst.category))})
+    return objects
+
+
+def batches_of(objects: list[dict], size: int, count: int) -> list[dict[str, np.ndarray]]:
+    """``count`` batches of exactly ``size`` objects, cycling through ``objects``."""
+    out = []
+    for b in range(count):
+        picked = [objects[(b * size + k) % len(objects)] for k in range(size)]
+        out.append({key: np.stack([o[key] for o in picked]) for key in picked[0]})
+    return out
+
+
+def whole_frames(session: PoseSession, data_dir: Path, out_dir: Path, repeats: int) -> tuple[list[float], dict, dict]:
+    """Frames through mempose-run's Runner: (frame seconds, per-stage ms lists, counts)."""
+    source = open_source(str(data_dir), "auto", None, None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runner = Runner(session, source, out_dir, vis=False)
+    try:
+        names = source.names
+        runner.process(0, names[0])  # warm-up, not counted
+        runner.frame_seconds.clear()
+        runner.timings = {s: [] for s in runner.timings}
+        runner.counts = {k: 0 for k in runner.counts}
+        for index in range(repeats):
+            runner.process(index + 1, names[index % len(names)])
+            time.sleep(PAUSE_S)
+    finally:
+        runner.close()
+    return runner.frame_seconds, runner.timings, runner.counts
+
+
+def median_ms(values: list[float]) -> float:
+    return float(np.median(values)) * 1e3
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
     parser.add_argument("--checkpoint", default=None, help="use this checkpoint instead of random weights")
-    parser.add_argument("--objects", type=int, default=4, help="objects per frame (K)")
-    parser.add_argument("--frames", type=int, default=10, help="timed frames per contender")
-    parser.add_argument("--threads", type=int, default=None, help="torch and onnxruntime threads")
+    parser.add_argument("--objects", type=int, default=4, help="objects per batch (K)")
+    parser.add_argument("--frames", type=int, default=10, help="timed batches / frames per contender")
+    parser.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
+    parser.add_argument("--int8", action="store_true", help="also export and time the int8 graphs")
+    parser.add_argument("--openvino", action="store_true", help="also time the OpenVINO backend")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
 
     work = Path(tempfile.mkdtemp(prefix="mempose_fps_"))
     if args.checkpoint:
@@ -96,50 +193,124 @@ def main(argv: list[str] | None = None) -> int:
                 fresh.memory.bank.normal_()
                 fresh.memory.fill.fill_(fresh.memory.length)
         fresh.save_checkpoint(checkpoint)
-    report = export_model(checkpoint, work / "model", verify=False, log=lambda _: None)
+    export_kwargs = {"int8": True} if args.int8 else {}
+    report = export_model(checkpoint, work / "model", verify=False, log=lambda _: None, **export_kwargs)
     model = MemPose.from_checkpoint(checkpoint).eval()
-    session = PoseSession(report.out_dir, threads=args.threads)
+    cfg = model.config
 
-    rng = np.random.default_rng(0)
-    frames = [random_valid_inputs(model, args.objects, rng) for _ in range(args.frames + 2)]
-    torch_times, onnx_times, stages = [], [], []
-    for i, inputs in enumerate(frames):
-        tensors = [torch.from_numpy(inputs[k]) for k in ("rgb", "points", "choose_idx", "category")]
-        start = time.perf_counter()
+    from mempose.data.synth import generate
+
+    data_dir = work / "data"
+    generate(data_dir, frames=max(6, args.frames), seed=100, split="test")
+    objects = synthetic_objects(data_dir, max(6, args.frames), cfg.num_points, cfg.image_size, list(cfg.categories))
+    batches = batches_of(objects, args.objects, args.frames + 2)
+
+    sessions: dict[str, PoseSession] = {"onnx_fp32": PoseSession(report.out_dir, threads=args.threads)}
+    if args.int8:
+        sessions["onnx_int8"] = PoseSession(report.out_dir, threads=args.threads, precision="int8")
+    if args.openvino:
+        try:
+            sessions["openvino_fp32"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino")
+        except ImportError as exc:
+            print(f"OpenVINO not measured: {exc}")
+
+    times: dict[str, list[float]] = {"torch": [], **{name: [] for name in sessions}}
+    stages: dict[str, list[dict]] = {name: [] for name in sessions}
+    for i, batch in enumerate(batches):
+        tensors = [torch.from_numpy(batch[k]) for k in ("rgb", "points", "choose_idx", "category")]
         with torch.no_grad():
-            model(*tensors)
-        t_torch = time.perf_counter() - start
-        start = time.perf_counter()
-        got = session.predict(inputs["rgb"], inputs["points"], inputs["choose_idx"], inputs["category"])
-        t_onnx = time.perf_counter() - start
-        if i >= 2:  # warm-up frames are not counted
-            torch_times.append(t_torch)
-            onnx_times.append(t_onnx)
-            stages.append(got.timing_ms)
+            elapsed = _timed(lambda: model(*tensors))
+        if i >= 2:
+            times["torch"].append(elapsed)
+        time.sleep(PAUSE_S)
+        for name, session in sessions.items():
+            holder = {}
+            elapsed = _timed(lambda: holder.update(pose=session.predict(batch["rgb"], batch["points"],
+                                                                        batch["choose_idx"], batch["category"])))
+            if i >= 2:
+                times[name].append(elapsed)
+                stages[name].append(holder["pose"].timing_ms)
+            time.sleep(PAUSE_S)
 
     k = args.objects
+    fp32 = sessions["onnx_fp32"]
+    frame_s, frame_stages, counts = whole_frames(fp32, data_dir, work / "run", args.frames)
+    update_session = PoseSession(report.out_dir, threads=args.threads, memory_mode="update")
+    frame_s_upd, frame_stages_upd, _ = whole_frames(update_session, data_dir, work / "run_update", args.frames)
+
+    feeds = {key: batches[0][key][:1] for key in ("rgb", "points", "choose_idx")}
+    for level, idx in enumerate(fps_index_chain(feeds["points"], cfg.sa_npoints)):
+        feeds[f"fps_idx{level}"] = idx
+    flops = count_graph_flops(report.out_dir / "encoder.onnx", feeds)
+    encoder_ms = float(np.median([st["encoder"] for st in stages["onnx_fp32"]]))
+    ceilings = gemm_ceilings(args.threads)
+    sample = {key: batches[0][key][:1] for key in ("rgb", "points", "choose_idx", "category")}
+
+    def per_object(name: str) -> float | None:
+        return median_ms(times[name]) / k if times.get(name) else None
+
+    def spread(name: str) -> list[float] | None:
+        return [min(times[name]) * 1e3 / k, max(times[name]) * 1e3 / k] if times.get(name) else None
+
+    total_upd = median_ms(frame_s_upd)
     result = {
-        "preset": model.config.preset,
-        "settings": {"objects": k, "frames": args.frames, "threads": args.threads or "default",
-                     "checkpoint": str(args.checkpoint) if args.checkpoint else "random weights"},
-        "torch_ms_per_object": float(np.median(torch_times)) * 1e3 / k,
-        "onnx_fp32_ms_per_object": float(np.median(onnx_times)) * 1e3 / k,
-        "onnx_int8_ms_per_object": None,
-        "ms_per_frame": float(np.median(onnx_times)) * 1e3,
-        "ms_per_frame_spread": [float(np.min(onnx_times)) * 1e3, float(np.max(onnx_times)) * 1e3],
-        "stages_ms": {s: float(np.median([st[s] for st in stages])) for s in stages[0]},
-        "gemm_gflops_ceiling": gemm_gflops(),
-        "first_pose_s": first_pose_seconds(report.out_dir, args.threads),
+        "preset": cfg.preset,
+        "settings": {"objects_per_batch": k, "batches": args.frames, "threads": args.threads,
+                     "checkpoint": str(args.checkpoint) if args.checkpoint else "random weights, full random bank",
+                     "inputs": "synthetic test frames (mempose.data.synth, seed 100), read from PNG",
+                     "torch": torch.__version__, "machine": platform.processor() or platform.machine()},
+        "torch_ms_per_object": per_object("torch"),
+        "onnx_fp32_ms_per_object": per_object("onnx_fp32"),
+        "onnx_int8_ms_per_object": per_object("onnx_int8"),
+        "openvino_fp32_ms_per_object": per_object("openvino_fp32"),
+        "spread_ms_per_object": {name: spread(name) for name in times if times[name]},
+        "ms_per_frame": median_ms(frame_s),
+        "frames_per_second": 1.0 / float(np.median(frame_s)),
+        "objects_per_frame": counts["objects"] / max(1, counts["frames"]),
+        "stages_ms": {s: float(np.median(v)) for s, v in frame_stages.items() if v},
+        "stages_ms_update": {s: float(np.median(v)) for s, v in frame_stages_upd.items() if v},
+        "memory_share_update": (float(np.median(frame_stages_upd["memory_update"]))
+                                + float(np.median(frame_stages_upd["memory_read"]))) / total_upd,
+        "batch_stages_ms": {name: {s: float(np.median([st[s] for st in stage_list])) for s in stage_list[0]}
+                            for name, stage_list in stages.items() if stage_list},
+        "encoder_gflop_per_object": flops.gflop,
+        "encoder_gflop_by_module": {m: v / 1e9 for m, v in sorted(flops.by_module.items(), key=lambda x: -x[1])},
+        "encoder_gflops_achieved": flops.gflop * k / (encoder_ms / 1e3),
+        "gemm_gflops_by_library": ceilings,
+        "gemm_gflops_ceiling": max(ceilings.values()),
+        "first_pose_s": first_pose_seconds(report.out_dir, args.threads, sample),
     }
-    result["onnx_speedup_vs_torch"] = result["torch_ms_per_object"] / result["onnx_fp32_ms_per_object"]
-    print("| preset | K | torch ms/object | ONNX fp32 ms/object | speed-up | ms/frame | first pose s | GEMM GFLOP/s |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| {result['preset']} | {k} | {result['torch_ms_per_object']:.1f} | {result['onnx_fp32_ms_per_object']:.1f} "
-          f"| {result['onnx_speedup_vs_torch']:.2f}x | {result['ms_per_frame']:.1f} | {result['first_pose_s']:.2f} "
-          f"| {result['gemm_gflops_ceiling']:.0f} |")
+    result["encoder_fraction_of_ceiling"] = result["encoder_gflops_achieved"] / result["gemm_gflops_ceiling"]
+    for name in ("onnx_fp32", "onnx_int8", "openvino_fp32"):
+        value = result[f"{name}_ms_per_object"]
+        result[f"{name}_speedup_vs_torch"] = result["torch_ms_per_object"] / value if value else None
+
+    def cell(value, fmt="{:.1f}"):
+        return "-" if value is None else fmt.format(value)
+
+    print(f"\n### {cfg.preset}, K = {k} objects per batch, {args.threads} threads, {args.frames} batches\n")
+    print("| contender | ms / object (median) | min-max | vs torch eager |")
+    print("|---|---:|---:|---:|")
+    print(f"| torch eager fp32 (reference) | {cell(result['torch_ms_per_object'])} | "
+          f"{cell(spread('torch')[0])}-{cell(spread('torch')[1])} | 1.00x |")
+    for name, label in (("onnx_fp32", "onnxruntime fp32"), ("onnx_int8", "onnxruntime int8"),
+                        ("openvino_fp32", "OpenVINO fp32")):
+        if result[f"{name}_ms_per_object"] is not None:
+            lo, hi = spread(name)
+            print(f"| {label} | {cell(result[f'{name}_ms_per_object'])} | {cell(lo)}-{cell(hi)} | "
+                  f"{cell(result[f'{name}_speedup_vs_torch'], '{:.2f}x')} |")
+    print(f"\nwhole frame (mempose-run path, fp32, frozen): {result['ms_per_frame']:.1f} ms = "
+          f"{result['frames_per_second']:.2f} FPS at {result['objects_per_frame']:.2f} objects/frame")
     print("stages (median ms per frame): " + ", ".join(f"{s} {v:.1f}" for s, v in result["stages_ms"].items()))
+    print(f"updating memory: update + read = {100 * result['memory_share_update']:.2f} % of the frame")
+    print(f"encoder: {result['encoder_gflop_per_object']:.2f} GFLOP/object counted, "
+          f"{result['encoder_gflops_achieved']:.0f} GFLOP/s achieved = "
+          f"{100 * result['encoder_fraction_of_ceiling']:.0f} % of the measured fp32 GEMM ceiling "
+          f"{result['gemm_gflops_ceiling']:.0f} GFLOP/s ("
+          + ", ".join(f"{lib} {v:.0f}" for lib, v in ceilings.items()) + ")")
+    print(f"process start to first pose: {result['first_pose_s']:.2f} s")
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 
