@@ -1,7 +1,8 @@
-"""``mempose-export ckpt.pt [-o DIR] [--opset N] [--no-verify]``.
+"""``mempose-export ckpt.pt [-o DIR] [--opset N] [--no-verify] [--int8 [--int8-force] [--int8-objects K]]``.
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
-says so), 2 usage error or unreadable checkpoint.
+says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),
+2 usage error or unreadable checkpoint.
 """
 from __future__ import annotations
 
@@ -21,16 +22,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     parser.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
     parser.add_argument("--verify-frames", type=int, default=3, help="frames per memory mode in the check")
+    parser.add_argument("--int8", action="store_true",
+                        help="also write dynamic int8 graphs (encoder.int8.onnx), checked against fp32")
+    parser.add_argument("--int8-force", action="store_true",
+                        help="keep the int8 graphs even when they fail the accuracy check (implies --int8)")
+    parser.add_argument("--int8-objects", type=int, default=64,
+                        help="rendered objects in the int8 accuracy check (default 64)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.int8_objects < 1:
+        parser.error("--int8-objects must be at least 1")
     from mempose.export.exporter import ExportError, export_model
 
     try:
         export_model(args.checkpoint, args.out, opset=args.opset, verify=not args.no_verify,
-                     verify_frames=args.verify_frames)
+                     verify_frames=args.verify_frames, int8=args.int8, int8_force=args.int8_force,
+                     int8_objects=args.int8_objects)
     except CheckpointError as exc:
         print(f"mempose-export: {exc}", file=sys.stderr)
         return 2

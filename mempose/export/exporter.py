@@ -27,6 +27,7 @@ import torch
 
 import mempose
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
+from mempose.export.quantize import DEFAULT_TEST_OBJECTS, Int8Report, quantize_model_dir, refusal_message
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
@@ -59,6 +60,7 @@ class ExportReport:
     file_bytes: dict[str, int]
     max_diffs: dict[str, float] = field(default_factory=dict)
     verified: bool | None = None  # None: verification skipped
+    int8: Int8Report | None = None  # None: no --int8
 
 
 def default_out_dir(checkpoint: str | os.PathLike) -> Path:
@@ -273,11 +275,17 @@ def export_model(
     verify: bool = True,
     verify_frames: int = 3,
     log: Callable[[str], None] = print,
+    int8: bool = False,
+    int8_force: bool = False,
+    int8_objects: int = DEFAULT_TEST_OBJECTS,
 ) -> ExportReport:
     """Export ``checkpoint`` to ``out_dir`` (default :func:`default_out_dir`) and verify it.
 
     Raises :class:`ExportError` when a graph is invalid or, with ``verify``, when any difference
     exceeds 1e-4; the directory is still written then (its manifest records the failed check).
+    With ``int8`` (or ``int8_force``) int8 graphs are added and checked against fp32 on
+    ``int8_objects`` rendered objects (:mod:`mempose.export.quantize`); when they fail the check the
+    fp32 directory is written without them and :class:`ExportError` is raised, unless ``int8_force``.
     """
     start = time.perf_counter()
     checkpoint = Path(checkpoint)
@@ -303,14 +311,21 @@ def export_model(
             verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
             data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs}
             write_manifest(staging, data)
+        int8_report = None
+        if (int8 or int8_force) and verified is False:
+            log("int8: skipped, the fp32 graphs failed their verification")
+        elif int8 or int8_force:
+            log("quantizing to int8 (dynamic, QInt8 per-channel weights) and checking it against fp32:")
+            int8_report = quantize_model_dir(staging, objects=int8_objects, force=int8_force, log=log)
         if target.exists():
             shutil.rmtree(target)
         os.replace(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    sizes = {name: (target / name).stat().st_size for name in [*data["files"], "manifest.json"]}
-    report = ExportReport(target, time.perf_counter() - start, sizes, diffs, verified)
+    int8_files = int8_report.files if int8_report is not None else []
+    sizes = {name: (target / name).stat().st_size for name in [*data["files"], *int8_files, "manifest.json"]}
+    report = ExportReport(target, time.perf_counter() - start, sizes, diffs, verified, int8_report)
     for name, size in sizes.items():
         log(f"  {name:18s} {size / 1e6:9.3f} MB")
     log(f"export took {report.seconds:.1f} s")
@@ -318,4 +333,9 @@ def export_model(
         worst = max(diffs, key=diffs.get)
         raise ExportError(f"verification failed: {worst} differs by {diffs[worst]:.3e} > {VERIFY_TOLERANCE:g} "
                           f"(the model directory {target} was written; its manifest records the failure)")
+    if int8_report is not None and not int8_report.passed:
+        if not int8_report.kept:
+            raise ExportError(refusal_message(target, int8_report.accuracy))
+        log(f"WARNING: the int8 graphs failed the accuracy check and were kept (--int8-force); {target}'s "
+            f"manifest records int8 passed: false")
     return report

@@ -5,7 +5,9 @@ and ``manifest.json``. The manifest records the format version, the network conf
 the preprocessing constants, each graph's input/output names, dtypes and shapes (``"batch"`` marks the
 dynamic axis), the opset, the versions used to export, and the sha256 and size of every file.
 :func:`load_manifest` checks all of it before anything is run, so a directory whose files do not match
-its manifest fails with the file and the reason instead of producing wrong poses.
+its manifest fails with the file and the reason instead of producing wrong poses. The optional
+``int8`` section (``mempose-export --int8``) names int8 variants of some graphs (``encoder.int8.onnx``),
+hashed in ``files`` like every other file; directories without it load as before.
 """
 from __future__ import annotations
 
@@ -97,6 +99,11 @@ class Manifest:
     def memory(self) -> dict[str, Any]:
         return self.data["memory"]
 
+    @property
+    def int8(self) -> dict[str, Any] | None:
+        """The optional ``int8`` section (``mempose-export --int8``): graph name -> file, options, accuracy."""
+        return self.data.get("int8")
+
     def graph(self, name: str) -> GraphSpec:
         return GraphSpec.from_dict(self.data["graphs"][name])
 
@@ -143,6 +150,14 @@ def load_manifest(directory: str | os.PathLike, check_hashes: bool = True) -> Ma
     needed = [data["graphs"][g]["file"] for g in GRAPH_NAMES]
     if data["memory"].get("enabled"):
         needed.append(data["memory"]["file"])
+    int8 = data.get("int8")  # optional: only directories exported with --int8 have it
+    if int8 is not None:
+        if not isinstance(int8, dict) or not isinstance(int8.get("graphs"), dict):
+            raise ManifestError(f"{path}: manifest's 'int8' section has no 'graphs' mapping")
+        unknown = sorted(set(int8["graphs"]) - set(GRAPH_NAMES))
+        if unknown:
+            raise ManifestError(f"{path}: manifest's 'int8' section lists unknown graphs {unknown}")
+        needed.extend(int8["graphs"].values())
     for name in needed:
         if name not in data["files"]:
             raise ManifestError(f"{path}: manifest has no hash for {name}")

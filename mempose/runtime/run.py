@@ -3,6 +3,7 @@
     mempose-run --images DIR --model MODEL_DIR [--out OUT] [--update-memory] [--save-memory PATH]
                 [--vis] [--intrinsics fx,fy,cx,cy | --camera FILE] [--threads N] [--strict]
                 [--segmentation SEG_DIR] [--layout auto|nocs|simple] [--overwrite]
+                [--backend onnxruntime|openvino] [--precision fp32|int8]
 
 Outputs in OUT: ``poses.jsonl`` (one line per frame, appended and flushed as each frame finishes),
 ``results/results_<k>.pkl`` in the NOCS evaluation format, ``vis/`` with ``--vis``, ``summary.json``.
@@ -36,9 +37,9 @@ from mempose.data.frames import (
     read_nocs_frame,
     read_simple_frame,
 )
-from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs
+from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs, prepare_depth
 from mempose.runtime.manifest import ManifestError
-from mempose.runtime.session import PoseSession
+from mempose.runtime.session import BACKENDS, PRECISIONS, PoseSession
 
 STAGES = ("preprocess", "fps", "encoder", "memory_update", "memory_read", "pose_head", "postprocess")
 
@@ -175,6 +176,7 @@ class Runner:
         try:
             frame = self.source.read(name)
             intr = frame.intrinsics
+            depth = prepare_depth(frame.depth_m)  # hole filling once per frame, shared by its objects
             rng = np.random.default_rng((self.seed, zlib.crc32(name.encode())))
             objects, inputs = [], []
             for inst in frame.instances:
@@ -185,9 +187,9 @@ class Runner:
                     if inst.category not in self.session.categories:
                         raise InstanceError(f"unknown category {inst.category!r} in the frame's labels; the "
                                             f"model knows {self.session.categories}")
-                    prepared = instance_inputs(frame.rgb, frame.depth_m, frame.mask_of(inst), inst.bbox, intr,
+                    prepared = instance_inputs(frame.rgb, depth, frame.mask_of(inst), inst.bbox, intr,
                                                num_points=self.session.num_points,
-                                               image_size=self.session.image_size, rng=rng)
+                                               image_size=self.session.image_size, rng=rng, fill_holes=False)
                     inputs.append((obj, prepared))
                 except InstanceError as exc:
                     obj.update(status="error", error=str(exc))
@@ -276,6 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy (default: the dataset's / REAL275)")
     group.add_argument("--camera", default=None, help="JSON file with fx, fy, cx, cy")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
+                        help="graph runtime (openvino needs the mempose[openvino] extra)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                        help="int8: the model's int8 graphs (mempose-export --int8) where it has them")
     parser.add_argument("--strict", action="store_true", help="stop at the first failed frame")
     parser.add_argument("--segmentation", default=None, help="folder of results_*.pkl test-time masks")
     parser.add_argument("--layout", choices=("auto", "nocs", "simple"), default="auto")
@@ -298,14 +304,15 @@ def main(argv: list[str] | None = None) -> int:
         if (out_dir / "poses.jsonl").exists() and not args.overwrite:
             raise UsageError(f"{out_dir / 'poses.jsonl'} exists; pass --overwrite or choose another --out")
         session = PoseSession(args.model, memory_mode="update" if args.update_memory else "frozen",
-                              threads=args.threads, seed=args.seed)
+                              threads=args.threads, seed=args.seed, backend=args.backend,
+                              precision=args.precision)
         if args.save_memory:
             model_bank = (Path(args.model) / session.manifest.memory["file"]).resolve() if session.bank else None
             if session.bank is None:
                 raise UsageError("--save-memory: this model has no memory")
             if Path(args.save_memory).resolve() == model_bank:
                 raise UsageError("--save-memory must not overwrite the model's own memory_bank.npz")
-    except (UsageError, ManifestError) as exc:
+    except (UsageError, ManifestError, ImportError) as exc:  # ImportError: --backend openvino not installed
         print(f"mempose-run: {exc}", file=sys.stderr)
         return 2
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -336,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.save_memory and session.bank is not None:
         session.bank.save(args.save_memory)
     summary = runner.summary(time.perf_counter() - start)
-    summary.update(interrupted=interrupted, model=str(args.model), memory_mode=session.memory_mode)
+    summary.update(interrupted=interrupted, model=str(args.model), memory_mode=session.memory_mode,
+                   precision=session.precision)
     atomic_write_bytes(out_dir / "summary.json", json.dumps(summary, indent=2).encode())
     print(f"frames {summary['frames']} (failed {summary['frames_failed']}), objects {summary['objects']} "
           f"(failed {summary['objects_failed']}), {summary['fps']:.2f} FPS")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,11 @@ import onnxruntime as ort
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
+from mempose.runtime.openvino_backend import OpenVinoGraph, open_openvino_graph
 from mempose.runtime.ort_env import open_session
+
+BACKENDS = ("onnxruntime", "openvino")
+PRECISIONS = ("fp32", "int8")
 
 
 
@@ -49,6 +54,10 @@ class PoseSession:
             by the first session of the process, see :mod:`mempose.runtime.ort_env`.
         check_hashes: verify every file's sha256 against the manifest (on by default).
         seed: seed of the noise generator used by the memory update when no noise is passed.
+        backend: ``onnxruntime`` (default) or ``openvino`` (the optional ``mempose[openvino]`` extra;
+            ``threads`` is then each graph's OpenVINO inference thread count).
+        precision: ``fp32`` (default) or ``int8``: the manifest's ``int8`` graph for each graph that
+            has one (``mempose-export --int8``), the fp32 graph for the others.
     """
 
     def __init__(
@@ -58,19 +67,33 @@ class PoseSession:
         threads: int | None = None,
         check_hashes: bool = True,
         seed: int | None = 0,
+        backend: str = "onnxruntime",
+        precision: str = "fp32",
     ) -> None:
         if memory_mode not in ("frozen", "update"):
             raise ValueError(f"memory_mode must be 'frozen' or 'update', got {memory_mode!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.backend = backend
         self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
         self.model_dir = Path(model_dir)
+        self.precision = precision
+        self.graph_files = self._graph_files(precision)
         self.memory_mode = memory_mode
-        self.sessions: dict[str, ort.InferenceSession] = {}
+        self.sessions: dict[str, ort.InferenceSession | OpenVinoGraph] = {}
         for name in GRAPH_NAMES:
-            path = self.manifest.path(self.manifest.graph(name).file)
+            path = self.manifest.path(self.graph_files[name])
             try:
-                self.sessions[name] = open_session(path, threads)
-            except Exception as exc:  # onnxruntime raises its own exception types
-                raise ManifestError(f"{path}: onnxruntime cannot load the graph ({type(exc).__name__}: {exc})") from exc
+                if backend == "openvino":
+                    self.sessions[name] = open_openvino_graph(path, threads)
+                else:
+                    self.sessions[name] = open_session(path, threads)
+            except ImportError:
+                raise  # openvino not installed: its message says how to install it
+            except Exception as exc:  # onnxruntime / openvino raise their own exception types
+                raise ManifestError(f"{path}: {backend} cannot load the graph ({type(exc).__name__}: {exc})") from exc
             self._check_io(name)
         memory = self.manifest.memory
         self.uses_memory = bool(memory["enabled"])
@@ -90,6 +113,20 @@ class PoseSession:
         self.fps_npoints = tuple(int(n) for n in prep["fps_npoints"])
         self.categories = self.manifest.categories
 
+    def _graph_files(self, precision: str) -> dict[str, str]:
+        """File of each graph for ``precision``; int8 falls back to fp32 for graphs left unquantized."""
+        files = {name: self.manifest.graph(name).file for name in GRAPH_NAMES}
+        if precision == "int8":
+            int8 = self.manifest.int8
+            if not int8 or not int8.get("graphs"):
+                raise ManifestError(f"{self.model_dir}: this model directory has no int8 graphs; re-export it "
+                                    f"with mempose-export --int8")
+            if int8.get("passed") is False:
+                warnings.warn(f"{self.model_dir}: its int8 graphs failed the export's accuracy check "
+                              f"(kept with --int8-force); poses may differ from fp32", stacklevel=3)
+            files.update(int8["graphs"])
+        return files
+
     def _check_io(self, name: str) -> None:
         spec = self.manifest.graph(name)
         session = self.sessions[name]
@@ -99,7 +136,7 @@ class PoseSession:
         want_out = [t.name for t in spec.outputs]
         if got_in != want_in or got_out != want_out:
             raise ManifestError(
-                f"{self.manifest.path(spec.file)}: graph inputs/outputs {got_in} -> {got_out} do not match "
+                f"{self.manifest.path(self.graph_files[name])}: graph inputs/outputs {got_in} -> {got_out} do not match "
                 f"the manifest's {want_in} -> {want_out}"
             )
 

@@ -1,0 +1,368 @@
+"""Dynamic int8 variants of an exported model directory, checked against its fp32 graphs.
+
+``quantize_model_dir(DIR)`` writes ``<graph>.int8.onnx`` next to the fp32 graphs with onnxruntime's
+``quantize_dynamic``: int8 weights (``QInt8``, signed, one scale per output channel, symmetric), uint8
+activations quantized at run time per tensor (``DynamicQuantizeLinear``), and ``MatMulConstBOnly``
+so that activation x activation matmuls (attention scores, kNN distances) stay fp32. It quantizes
+the plain exported graphs: ``quantize_dynamic`` cannot handle graphs already rewritten by
+``onnxruntime.transformers``' optimizer, and onnxruntime applies its own fusions (it turns
+``DynamicQuantizeLinear + MatMulInteger + Mul`` into ``DynamicQuantizeMatMul``) when it loads them.
+
+Then the check: the fp32 and the int8 :class:`PoseSession` (frozen memory) pose the same objects,
+rendered by ``mempose-synth`` (test split, fixed seed, one batch per rendered frame as
+``mempose-run`` batches them, so the per-tensor activation ranges are those of real use), and the
+differences per object are: rotation (geodesic angle between R_fp32 and R_int8, degrees),
+translation (cm) and size (L2 norm of the extents' difference, cm). The int8 graphs pass when at
+least 95 % of the objects are within 1 degree AND 0.5 cm; otherwise they are removed again (the fp32
+directory stays as it was) unless ``force``. The manifest lists them under the optional top-level
+key ``"int8"`` (graph files, options, accuracy) and hashes them in ``"files"``.
+
+Decisions, measured on this machine (AMD EPYC, AVX2 + FMA, no VNNI; onnxruntime 1.32, 2 threads,
+batch 4 random valid inputs, random weights, 3 warm-up runs then the median of 15 runs alternating
+fp32 and int8; int8 = MatMul nodes quantized, reduce_range, as shipped)::
+
+    graph (preset)          fp32 ms   int8 ms   fp32/int8   file MB fp32 -> int8
+    encoder (tiny)            131.6     132.6     0.99         4.6 -> 4.3
+    memory_read (tiny)          0.37      0.47    0.79         0.05 -> 0.03
+    pose_head (tiny)            4.87      4.90    0.99         1.5 -> 0.6
+    encoder (vits14)         1165.8    1164.4     1.00       113.7 -> 39.7
+    memory_read (vits14)        2.35      2.60    0.91         0.8 -> 0.2
+    pose_head (vits14)         35.8      36.1     0.99        17.5 -> 6.2
+
+* Without VNNI, MLAS's u8s8 GEMM (``vpmaddubsw`` + ``vpmaddwd``) is no faster than its fp32 FMA
+  GEMM: a lone 1028x384x1536 MatMul ran 14.1 ms fp32 (86 GFLOP/s) vs 14.8 ms int8, and dynamic
+  quantization adds a min/max and a quantize pass over every activation. No graph gets faster on
+  this CPU; int8 buys 3x smaller weights here and speed only on CPUs with VNNI (``vpdpbusd``).
+* ``ConvInteger`` has no packed kernel (im2col + integer GEMM), onnxruntime's NCHWc fp32 ``Conv``
+  is much faster: quantizing the encoder's Conv nodes too made it 1.5x slower (tiny: 130.5 ->
+  197.4 ms; vits14: fp32/int8 0.87, its PointNet++ SA layers 4x slower) and less accurate (tiny.pt:
+  95.3 % of objects within the tolerances instead of 100 %). So the encoder's Convs stay fp32 and
+  only its MatMuls (DINOv2 blocks, keypoint detector, GAFA MLPs) are quantized: ``ENCODER_OP_TYPES``.
+* memory_read and pose_head stay fp32 (``QUANTIZED_GRAPHS``): int8 does not pay (no faster, the read
+  is slower) and they are a small share of the frame. The encoder is quantized because it holds
+  most of the weights and int8 is what the export is asked for.
+
+Not used: onnxruntime's ``quant_pre_process``. Its symbolic shape inference fails on the encoder
+(an assertion in ``_infer_Reshape`` on the data-dependent reshapes); without it, it only turns
+``Constant`` nodes into initializers, which changes nothing the quantizer does.
+
+``reduce_range``: without VNNI, ``vpmaddubsw`` adds two u8 x s8 products into a saturating int16,
+which overflows when both operands are near full range; ``reduce_range=True`` quantizes weights to 7
+bits (+-64) so that the pair sum cannot saturate (255 * 64 * 2 < 32767). Measured with the check
+below (64 rendered objects, MatMul-only encoder): shipped tiny.pt, reduce_range False: 79.7 % within
+1 deg / 0.5 cm (median 0.42 deg, max 2.9 deg) -> fails; True: 100 % (median 0.051 deg, max 0.22 deg,
+translation max 0.086 cm). vits14 random weights: False 100 % (median 0.109 deg, max 0.22 deg), True
+100 % (median 0.017 deg, max 0.033 deg, translation max 0.004 cm). So
+``REDUCE_RANGE = True``: the saturation is real on this CPU, and on VNNI CPUs (no saturation) 7-bit
+weights cost little.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from mempose.runtime.manifest import MANIFEST_NAME, load_manifest, write_manifest
+
+QUANTIZED_GRAPHS: tuple[str, ...] = ("encoder",)
+ENCODER_OP_TYPES: tuple[str, ...] = ("MatMul",)
+REDUCE_RANGE = True
+INT8_SUFFIX = ".int8.onnx"
+
+DEFAULT_TEST_OBJECTS = 64
+TEST_SET_SEED = 9001  # mempose-synth test split; training used seeds 1 and 2 (models/README.md)
+TEST_VIEWS_PER_SCENE = 2
+ROTATION_TOLERANCE_DEG = 1.0
+TRANSLATION_TOLERANCE_CM = 0.5
+MIN_PASS_FRACTION = 0.95
+
+
+class QuantizeError(RuntimeError):
+    """A quantized graph is not a valid stand-in for its fp32 graph."""
+
+
+@dataclass
+class Int8Report:
+    """What :func:`quantize_model_dir` did. ``kept``: the int8 graphs are in the directory."""
+
+    passed: bool
+    kept: bool
+    files: list[str]
+    accuracy: dict[str, Any]
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+def int8_file_name(fp32_file: str) -> str:
+    """``encoder.onnx`` -> ``encoder.int8.onnx``."""
+    stem = fp32_file[: -len(".onnx")] if fp32_file.endswith(".onnx") else fp32_file
+    return stem + INT8_SUFFIX
+
+
+def quantization_options(reduce_range: bool = REDUCE_RANGE) -> dict[str, Any]:
+    """The settings recorded in the manifest (``manifest["int8"]["options"]``)."""
+    import onnxruntime
+
+    return {
+        "method": "onnxruntime.quantization.quantize_dynamic",
+        "weight_type": "QInt8",
+        "activation_type": "QUInt8 (dynamic, per tensor)",
+        "per_channel": True,
+        "reduce_range": bool(reduce_range),
+        "op_types": {name: list(ENCODER_OP_TYPES) for name in QUANTIZED_GRAPHS},
+        "extra_options": {"MatMulConstBOnly": True},
+        "onnxruntime": onnxruntime.__version__,
+    }
+
+
+def vector_weight_matmuls(path: Path) -> list[str]:
+    """MatMul nodes of the graph whose constant B is not a 2-D matrix (a 1-D weight vector).
+
+    onnxruntime fuses a quantized MatMul with the Add after it into ``MatMulIntegerToFloat`` and
+    takes the Add's operand as a per-column bias; with a 1-D B (a mat-vec, whose output has no
+    column axis) that fusion is wrong and the session fails at run time ("bias tensor's element
+    count must equal B's last dimension"). Such mat-vecs are tiny, so they stay fp32.
+    """
+    import onnx
+
+    graph = onnx.load(str(path), load_external_data=False).graph
+    ranks = {t.name: len(t.dims) for t in graph.initializer}
+    return [node.name for node in graph.node
+            if node.op_type == "MatMul" and node.input[1] in ranks and ranks[node.input[1]] != 2]
+
+
+def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool) -> list[str]:
+    """Write the dynamic int8 version of the fp32 graph ``source`` to ``target`` and check it.
+
+    Returns the names of the nodes of ``op_types`` left in fp32 (:func:`vector_weight_matmuls`).
+    """
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    excluded = vector_weight_matmuls(source)
+    quant_logger = logging.getLogger()  # the quantizer warns about pre-processing through the root logger
+    level = quant_logger.level
+    quant_logger.setLevel(logging.ERROR)
+    try:
+        quantize_dynamic(str(source), str(target), op_types_to_quantize=list(op_types), per_channel=True,
+                         reduce_range=reduce_range, weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
+                         extra_options={"MatMulConstBOnly": True})
+    finally:
+        quant_logger.setLevel(level)
+    check_int8_graph(source, target)
+    return excluded
+
+
+def check_int8_graph(fp32_path: Path, int8_path: Path) -> dict[str, int]:
+    """Raise :class:`QuantizeError` unless ``int8_path`` has the fp32 graph's input/output names, at
+    least one integer op, and only signed int8 weights; returns the count of each integer op."""
+    import onnx
+
+    fp32, int8 = onnx.load(str(fp32_path)), onnx.load(str(int8_path))
+    for kind in ("input", "output"):
+        want = [v.name for v in getattr(fp32.graph, kind)]
+        got = [v.name for v in getattr(int8.graph, kind)]
+        if got != want:
+            raise QuantizeError(f"{int8_path}: graph {kind}s {got} differ from {fp32_path.name}'s {want}")
+    initializers = {t.name: t for t in int8.graph.initializer}
+    unsigned = sorted(name for name, t in initializers.items() if t.data_type == onnx.TensorProto.UINT8)
+    if unsigned:
+        raise QuantizeError(f"{int8_path}: uint8 weights {unsigned[:3]} (weights must be signed QInt8)")
+    counts: dict[str, int] = {}
+    for node in int8.graph.node:
+        if node.op_type in ("MatMulInteger", "ConvInteger"):
+            counts[node.op_type] = counts.get(node.op_type, 0) + 1
+            weight = initializers.get(node.input[1])
+            if weight is None or weight.data_type != onnx.TensorProto.INT8:
+                raise QuantizeError(f"{int8_path}: {node.name} has no int8 weight initializer")
+    if not counts:
+        raise QuantizeError(f"{int8_path}: no node was quantized (no MatMulInteger / ConvInteger)")
+    return counts
+
+
+def rendered_test_batches(count: int, num_points: int, image_size: int, categories: list[str],
+                          seed: int = TEST_SET_SEED) -> Iterator[dict[str, np.ndarray]]:
+    """``count`` objects of rendered ``mempose-synth`` test scenes, one batch per frame.
+
+    Each batch: ``rgb`` (B, 3, S, S) float32, ``points`` (B, N, 3) float32, ``choose_idx`` (B, N)
+    int64, ``category`` (B,) int64 indices into ``categories`` (objects of other categories and
+    objects with too few depth pixels are skipped). Deterministic for a seed.
+    """
+    from mempose.data import synth
+    from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs, prepare_depth
+    from mempose.data.shapes import CATEGORIES
+
+    camera = synth.Intrinsics.named("real")
+    intrinsics = Intrinsics(camera.fx, camera.fy, camera.cx, camera.cy)
+    done = 0
+    scene_index = 0
+    while done < count:
+        scene_index += 1
+        if scene_index > 100 + count:
+            raise QuantizeError(f"rendered scenes gave only {done} usable objects of {categories}")
+        rng = synth.scene_rng(seed, "test", scene_index)
+        scene = synth.compose_scene(rng, "test")
+        for view, frame in enumerate(synth.render_scene_frames(scene, rng, TEST_VIEWS_PER_SCENE, camera)):
+            depth = prepare_depth(frame.depth.astype(np.float32) / 1000.0)  # mm -> m, holes filled once
+            sample_rng = np.random.default_rng((seed, scene_index, view))
+            objects = []
+            for instance_id, class_id, bbox in zip(frame.labels["instance_ids"], frame.labels["class_ids"],
+                                                   frame.labels["bboxes"]):
+                name = CATEGORIES[int(class_id) - 1]
+                if name not in categories or done + len(objects) >= count:
+                    continue
+                try:
+                    inputs = instance_inputs(frame.color, depth, frame.mask == instance_id, bbox, intrinsics,
+                                             num_points=num_points, image_size=image_size, rng=sample_rng,
+                                             fill_holes=False)
+                except InstanceError:
+                    continue
+                objects.append((categories.index(name), inputs))
+            if not objects:
+                continue
+            done += len(objects)
+            yield {
+                "rgb": np.stack([p["rgb"] for _, p in objects]),
+                "points": np.stack([p["points"] for _, p in objects]),
+                "choose_idx": np.stack([p["choose_idx"] for _, p in objects]),
+                "category": np.array([c for c, _ in objects], dtype=np.int64),
+            }
+            if done >= count:
+                return
+
+
+def rotation_angle_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:
+    """Geodesic angle (degrees) between rotations (..., 3, 3).
+
+    ``||A - B||_F = 2 sqrt(2) sin(theta / 2)``; unlike ``arccos((trace(A^T B) - 1) / 2)`` this keeps
+    its precision at the hundredths of a degree that int8 differences are.
+    """
+    diff = np.asarray(rot_a, np.float64) - np.asarray(rot_b, np.float64)
+    chord = np.sqrt(np.einsum("...ij,...ij->...", diff, diff)) / (2.0 * np.sqrt(2.0))
+    return np.degrees(2.0 * np.arcsin(np.clip(chord, 0.0, 1.0)))
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
+            "max": float(np.max(values))}
+
+
+def compare_precisions(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST_OBJECTS,
+                       rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
+                       translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
+                       min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED,
+                       threads: int | None = None) -> dict[str, Any]:
+    """Pose differences fp32 vs int8 of ``model_dir`` (listing int8 graphs) on rendered objects.
+
+    Returns the accuracy record of the manifest: per-object differences, their median / p95 / max,
+    the fraction within both tolerances and ``passed`` (that fraction >= ``min_fraction``).
+    """
+    from mempose.runtime.session import PoseSession
+
+    fp32 = PoseSession(model_dir, precision="fp32", threads=threads)
+    int8 = PoseSession(model_dir, precision="int8", threads=threads)
+    rotation, translation, size, category = [], [], [], []
+    for batch in rendered_test_batches(objects, fp32.num_points, fp32.image_size, fp32.categories, seed):
+        args = (batch["rgb"], batch["points"], batch["choose_idx"], batch["category"])
+        ref, got = fp32.predict(*args), int8.predict(*args)
+        rotation.append(rotation_angle_deg(ref.rotation, got.rotation))
+        translation.append(np.linalg.norm(ref.translation.astype(np.float64) - got.translation, axis=1) * 100)
+        size.append(np.linalg.norm(ref.size.astype(np.float64) - got.size, axis=1) * 100)
+        category.extend(fp32.categories[c] for c in batch["category"])
+    rot, trans, sz = np.concatenate(rotation), np.concatenate(translation), np.concatenate(size)
+    within = (rot <= rotation_tol_deg) & (trans <= translation_tol_cm)
+    fraction = float(within.mean())
+    return {
+        "objects": int(rot.size),
+        "test_set": f"mempose-synth test split, seed {seed}, {TEST_VIEWS_PER_SCENE} views per scene, "
+                    f"one batch per frame, frozen memory",
+        "rotation_deg": _stats(rot),
+        "translation_cm": _stats(trans),
+        "size_cm": _stats(sz),
+        "criterion": {"rotation_deg": rotation_tol_deg, "translation_cm": translation_tol_cm,
+                      "min_fraction": min_fraction},
+        "fraction_within": fraction,
+        "passed": bool(fraction >= min_fraction),
+        "per_object": {"category": category, "rotation_deg": [round(float(v), 5) for v in rot],
+                       "translation_cm": [round(float(v), 5) for v in trans],
+                       "size_cm": [round(float(v), 5) for v in sz]},
+    }
+
+
+def accuracy_table(accuracy: dict[str, Any]) -> list[str]:
+    """The log lines of an accuracy record."""
+    crit = accuracy["criterion"]
+    lines = [f"  int8 vs fp32 on {accuracy['objects']} objects ({accuracy['test_set']}):",
+             f"    {'':16s} {'median':>9s} {'p95':>9s} {'max':>9s}"]
+    for key, label in (("rotation_deg", "rotation (deg)"), ("translation_cm", "translation (cm)"),
+                       ("size_cm", "size (cm)")):
+        s = accuracy[key]
+        lines.append(f"    {label:16s} {s['median']:9.4f} {s['p95']:9.4f} {s['max']:9.4f}")
+    lines.append(f"    within {crit['rotation_deg']:g} deg and {crit['translation_cm']:g} cm: "
+                 f"{accuracy['fraction_within']:.1%} (need {crit['min_fraction']:.0%}): "
+                 f"{'passed' if accuracy['passed'] else 'FAILED'}")
+    return lines
+
+
+def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST_OBJECTS, force: bool = False,
+                       reduce_range: bool = REDUCE_RANGE, rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
+                       translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
+                       min_fraction: float = MIN_PASS_FRACTION, threads: int | None = None,
+                       log: Callable[[str], None] = print) -> Int8Report:
+    """Add int8 graphs to the fp32 model directory ``model_dir`` and check them (see module doc).
+
+    The manifest gains ``"int8": {"graphs", "options", "accuracy", "passed"}`` and the int8 files
+    in ``"files"``. When the check fails and not ``force``, the int8 files are deleted and the
+    manifest is restored (the report says ``kept=False``); nothing is raised, the caller decides.
+    """
+    model_dir = Path(model_dir)
+    manifest = load_manifest(model_dir)
+    earlier = set((manifest.int8 or {}).get("graphs", {}).values())  # re-quantizing replaces them
+    original = {key: value for key, value in manifest.data.items() if key != "int8"}
+    original["files"] = [name for name in manifest.data["files"] if name not in earlier]
+    graphs: dict[str, str] = {}
+    kept_fp32: dict[str, list[str]] = {}
+    try:
+        for name in QUANTIZED_GRAPHS:
+            fp32_file = manifest.graph(name).file
+            graphs[name] = int8_file_name(fp32_file)
+            kept_fp32[name] = quantize_graph(model_dir / fp32_file, model_dir / graphs[name], ENCODER_OP_TYPES,
+                                             reduce_range)
+        options = {**quantization_options(reduce_range), "excluded_nodes": kept_fp32}
+        data = {**original, "files": [*original["files"], *graphs.values()],
+                "int8": {"graphs": graphs, "options": options, "accuracy": None, "passed": None}}
+        write_manifest(model_dir, data)
+        accuracy = compare_precisions(model_dir, objects, rotation_tol_deg, translation_tol_cm, min_fraction,
+                                      threads=threads)
+    except BaseException:
+        _remove_int8(model_dir, graphs.values(), original)
+        raise
+    for line in accuracy_table(accuracy):
+        log(line)
+    passed = accuracy["passed"]
+    if not passed and not force:
+        _remove_int8(model_dir, graphs.values(), original)
+        return Int8Report(False, False, [], accuracy, options)
+    data["int8"].update(accuracy=accuracy, passed=passed)
+    write_manifest(model_dir, data)
+    for stale in earlier - set(graphs.values()):  # int8 files of an earlier run no longer listed
+        (model_dir / stale).unlink(missing_ok=True)
+    return Int8Report(passed, True, list(graphs.values()), accuracy, options)
+
+
+def _remove_int8(model_dir: Path, files, original: dict[str, Any]) -> None:
+    for name in files:
+        (model_dir / name).unlink(missing_ok=True)
+    if (model_dir / MANIFEST_NAME).exists():
+        write_manifest(model_dir, original)
+
+
+def refusal_message(model_dir: Path, accuracy: dict[str, Any]) -> str:
+    crit = accuracy["criterion"]
+    return (f"int8 accuracy check failed: only {accuracy['fraction_within']:.1%} of {accuracy['objects']} objects "
+            f"within {crit['rotation_deg']:g} deg and {crit['translation_cm']:g} cm of fp32 (need "
+            f"{crit['min_fraction']:.0%}); the int8 graphs were not kept, the fp32 model directory {model_dir} is "
+            f"valid (pass --int8-force to keep them anyway)")
+

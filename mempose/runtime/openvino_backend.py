@@ -1,0 +1,128 @@
+"""Optional OpenVINO backend: one exported ``.onnx`` graph behind the onnxruntime session interface.
+
+:func:`open_openvino_graph` compiles a graph for OpenVINO's CPU plugin and returns an
+:class:`OpenVinoGraph`, which offers the part of ``onnxruntime.InferenceSession`` that
+:class:`~mempose.runtime.session.PoseSession` calls: ``get_inputs()`` / ``get_outputs()`` (objects with
+``.name``, in the graph's order) and ``run(output_names | None, feeds) -> list[np.ndarray]``. OpenVINO
+reads the ONNX file itself; the ``"batch"`` axis (dim 0) stays dynamic, so one compiled graph serves
+every batch size. ``openvino`` is imported only when a graph is opened: it is the ``mempose[openvino]``
+extra, not a core dependency.
+
+Measured (openvino 2026.4.1 vs onnxruntime 1.32.0, this 2-core AVX2 EPYC, random weights, warm bank,
+batch 4, 2 threads, contenders alternating in one process with 50 ms pauses, 7 runs after 2 warm-ups;
+ms per object; "predict" is the whole ``PoseSession.predict`` incl. the NumPy FPS chain):
+
+======  ===========  ============  ===========  ============  =====================
+preset  ORT encoder  OV f32 enc.   ORT predict  OV f32 pred.  session creation (s)
+======  ===========  ============  ===========  ============  =====================
+tiny    43.7         36.9          51.6         44.3          ORT 0.30, OV 1.3
+vits14  303-306      285-288       318-323      300-302       ORT 0.77-0.85, OV 2.1-2.5
+======  ===========  ============  ===========  ============  =====================
+
+tiny: medians of a quiet run. vits14: best of 7 in each of three runs, because other jobs shared
+the 2 cores (medians swung 2x; the paired per-frame OV/ORT median ratio was 0.85-0.93 in each run). Under
+that contention OV slowed less than ORT. Poses agree within 1e-6. ``import openvino`` 0.25-0.45 s
+(onnxruntime 0.13-0.27 s). The bf16 hint is accepted but this CPU has no bf16 units, so OpenVINO
+compiles f32 anyway (``inference_precision`` reads back f32, same speed). OpenVINO is 14-16 %
+faster on tiny and 5-6 % on vits14; onnxruntime stays the default since openvino is not a core
+dependency.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["OpenVinoGraph", "PortName", "open_openvino_graph", "PRECISION_HINTS"]
+
+# Accepted ``precision_hint`` values -> OpenVINO element type names.
+PRECISION_HINTS = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
+INSTALL_HINT = "pip install openvino (or pip install 'mempose[openvino]')"
+
+
+@dataclass(frozen=True)
+class PortName:
+    """One input or output of a graph; ``name`` as in the ONNX file (like onnxruntime's NodeArg)."""
+
+    name: str
+
+
+def _import_openvino() -> Any:
+    try:
+        import openvino
+    except ImportError as exc:
+        raise ImportError(f"the openvino backend needs the openvino package: {INSTALL_HINT}") from exc
+    return openvino
+
+
+class OpenVinoGraph:
+    """A compiled OpenVINO CPU graph answering like an onnxruntime ``InferenceSession``.
+
+    One infer request is reused across calls (graphs run one after another, never concurrently
+    from several threads on the same object). Outputs are copied out of the request, so arrays
+    returned by an earlier ``run`` stay valid after the next one.
+    """
+
+    def __init__(self, compiled: Any, path: str, precision: str) -> None:
+        self.path = path
+        self.compiled = compiled
+        self.inference_precision = precision  # what OpenVINO actually compiled to, e.g. "f32"
+        self._inputs = [PortName(port.get_any_name()) for port in compiled.inputs]
+        self._outputs = [PortName(port.get_any_name()) for port in compiled.outputs]
+        self._output_index = {port.name: i for i, port in enumerate(self._outputs)}
+        self._request = compiled.create_infer_request()
+
+    def get_inputs(self) -> list[PortName]:
+        return list(self._inputs)
+
+    def get_outputs(self) -> list[PortName]:
+        return list(self._outputs)
+
+    def run(self, output_names: list[str] | None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Outputs named in ``output_names`` (all, in graph order, for None) for the input ``feeds``."""
+        wanted = [port.name for port in self._inputs]
+        if sorted(feeds) != sorted(wanted):
+            raise ValueError(f"{self.path}: feeds {sorted(feeds)} do not match the graph inputs {wanted}")
+        names = [port.name for port in self._outputs] if output_names is None else list(output_names)
+        unknown = [n for n in names if n not in self._output_index]
+        if unknown:
+            raise ValueError(f"{self.path}: no outputs named {unknown}; the graph has {list(self._output_index)}")
+        # share_inputs: feeds are already contiguous arrays of the graph's dtypes, no copy needed;
+        # outputs are not shared (default), so each call returns fresh arrays.
+        results = self._request.infer(feeds, share_inputs=True).to_tuple()
+        return [np.asarray(results[self._output_index[n]]) for n in names]
+
+
+def open_openvino_graph(path: str | os.PathLike, threads: int | None, precision_hint: str = "f32") -> OpenVinoGraph:
+    """Compile the ONNX graph at ``path`` for OpenVINO's CPU plugin in latency mode.
+
+    Args:
+        path: an ``.onnx`` file (its batch axis may be dynamic).
+        threads: OpenVINO inference threads for this graph (None or 0: OpenVINO's default).
+        precision_hint: ``f32``, ``bf16`` or ``f16``; the CPU plugin falls back to f32 where the
+            processor has no such units (a warning says so).
+
+    Raises:
+        ImportError: openvino is not installed (the message says how to install it).
+        ValueError: unknown ``precision_hint``.
+    """
+    if precision_hint not in PRECISION_HINTS:
+        raise ValueError(f"precision_hint must be one of {sorted(PRECISION_HINTS)}, got {precision_hint!r}")
+    ov = _import_openvino()
+    config: dict[Any, Any] = {
+        ov.properties.hint.performance_mode: ov.properties.hint.PerformanceMode.LATENCY,
+        ov.properties.hint.inference_precision: getattr(ov.Type, PRECISION_HINTS[precision_hint]),
+    }
+    if threads:
+        config[ov.properties.inference_num_threads] = int(threads)
+    source = str(path)
+    core = ov.Core()
+    compiled = core.compile_model(core.read_model(source), "CPU", config)
+    effective = compiled.get_property(ov.properties.hint.inference_precision).get_type_name()
+    if effective != PRECISION_HINTS[precision_hint]:
+        warnings.warn(f"{source}: OpenVINO's CPU plugin runs {effective} instead of the {precision_hint} hint "
+                      f"(the processor lacks native {precision_hint})", stacklevel=2)
+    return OpenVinoGraph(compiled, source, effective)

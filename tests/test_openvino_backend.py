@@ -1,0 +1,119 @@
+"""The optional OpenVINO backend gives the onnxruntime poses on a real exported tiny model directory.
+
+Tests that run OpenVINO skip when it is not installed (it is the ``mempose[openvino]`` extra, not in
+CI); the backend-name check and the missing-package message run everywhere.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from mempose.data.synth import main as synth_main
+from mempose.export.exporter import export_model, random_valid_inputs
+from mempose.model.config import get_preset
+from mempose.model.network import MemPose
+from mempose.runtime.fps import fps_index_chain
+from mempose.runtime.run import main as run_main
+from mempose.runtime.session import PoseSession
+
+POSE_FIELDS = ("rotation", "translation", "size", "kpt_nocs", "keypoints")
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    """A tiny model directory whose bank is full for every category, so memory_read runs."""
+    root = tmp_path_factory.mktemp("ov_tiny")
+    torch.manual_seed(0)
+    model = MemPose(get_preset("tiny"))
+    mem = model.memory
+    with torch.no_grad():
+        mem.bank.copy_(torch.nn.functional.layer_norm(torch.randn(mem.bank.shape), (mem.entry_dim,)))
+        mem.fill.fill_(mem.length)
+    model.save_checkpoint(root / "tiny.pt")
+    return model.eval(), export_model(root / "tiny.pt", verify=False, log=lambda _: None).out_dir
+
+
+@pytest.fixture(scope="module")
+def both_sessions(tiny_dir):
+    pytest.importorskip("openvino")
+    model, model_dir = tiny_dir
+    return model, PoseSession(model_dir), PoseSession(model_dir, threads=2, backend="openvino")
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_openvino_poses_match_onnxruntime(both_sessions, batch):
+    model, ort_session, ov_session = both_sessions
+    inputs = random_valid_inputs(model, batch, np.random.default_rng(batch))
+    category = inputs["category"]
+    assert ov_session.bank.warm()[category].all()  # the read is part of what is compared
+    fps = fps_index_chain(inputs["points"], ov_session.fps_npoints)
+    args = (inputs["rgb"], inputs["points"], inputs["choose_idx"], category)
+    want = ort_session.predict(*args, fps_idx=fps)
+    got = ov_session.predict(*args, fps_idx=fps)
+    for name in POSE_FIELDS:
+        assert getattr(got, name).shape == getattr(want, name).shape, name
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=1e-4, rtol=0, err_msg=name)
+
+
+def test_openvino_graph_names_order_and_selected_outputs(both_sessions):
+    model, ort_session, ov_session = both_sessions
+    for name, graph in ov_session.sessions.items():
+        ort_graph = ort_session.sessions[name]
+        assert [p.name for p in graph.get_inputs()] == [p.name for p in ort_graph.get_inputs()], name
+        assert [p.name for p in graph.get_outputs()] == [p.name for p in ort_graph.get_outputs()], name
+    graph = ov_session.sessions["memory_read"]
+    rng = np.random.default_rng(0)
+    feeds = {n: rng.normal(size=(2, 96, 64)).astype(np.float32) for n in ("global_feats", "memory_rows")}
+    (everything,) = graph.run(None, feeds)
+    (selected,) = graph.run(["aug_feats"], feeds)
+    assert everything.shape == (2, 96, 64)
+    np.testing.assert_array_equal(everything, selected)  # and the first result survived the second run
+    with pytest.raises(ValueError, match="no outputs named"):
+        graph.run(["nope"], feeds)
+    with pytest.raises(ValueError, match="memory_read.onnx: feeds"):
+        graph.run(None, {"global_feats": feeds["global_feats"]})
+
+
+def test_unknown_backend_is_refused(tiny_dir):
+    with pytest.raises(ValueError, match="backend must be one of"):
+        PoseSession(tiny_dir[1], backend="nope")
+
+
+def test_missing_openvino_says_how_to_install(tiny_dir, monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # makes `import openvino` fail, as when absent
+    with pytest.raises(ImportError, match="pip install openvino"):
+        PoseSession(tiny_dir[1], backend="openvino")
+
+
+def test_mempose_run_backend_openvino_matches_onnxruntime(tiny_dir, tmp_path):
+    pytest.importorskip("openvino")
+    frames = tmp_path / "frames"
+    assert synth_main(["--out", str(frames), "--frames", "2", "--seed", "3", "--split", "test",
+                       "--frames-per-scene", "2", "--no-progress"]) == 0
+    objects = {}
+    for backend in ("onnxruntime", "openvino"):
+        out = tmp_path / backend
+        assert run_main(["--images", str(frames), "--model", str(tiny_dir[1]), "--out", str(out),
+                         "--backend", backend, "--no-progress"]) == 0
+        records = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
+        assert len(records) == 2 and all(r["status"] == "ok" for r in records)
+        objects[backend] = [o for r in records for o in r["objects"]]
+    assert len(objects["openvino"]) == len(objects["onnxruntime"]) > 0
+    for got, want in zip(objects["openvino"], objects["onnxruntime"]):
+        for key in ("R", "t", "size"):
+            np.testing.assert_allclose(got[key], want[key], atol=1e-4, rtol=0, err_msg=key)
+
+
+def test_mempose_run_without_openvino_exits_2(tiny_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    frames = tmp_path / "frames"  # real frames, so that the backend is what fails
+    assert synth_main(["--out", str(frames), "--frames", "1", "--seed", "3", "--split", "test",
+                       "--no-progress"]) == 0
+    code = run_main(["--images", str(frames), "--model", str(tiny_dir[1]), "--out", str(tmp_path / "out"),
+                     "--backend", "openvino", "--no-progress"])
+    assert code == 2
+    assert "pip install openvino" in capsys.readouterr().err
