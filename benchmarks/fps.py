@@ -54,7 +54,7 @@ from mempose.export.flops import count_graph_flops
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
-from mempose.runtime.ort_env import open_session
+from mempose.runtime.ort_env import configure_global_pool, open_session
 from mempose.runtime.run import Runner, open_source
 from mempose.runtime.session import PoseSession
 
@@ -180,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    configure_global_pool(args.threads)  # before the export's own checks open sessions
 
     work = Path(tempfile.mkdtemp(prefix="mempose_fps_"))
     if args.checkpoint:

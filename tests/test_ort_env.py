@@ -52,3 +52,15 @@ def test_a_direct_per_session_pool_is_refused_once_the_global_pool_exists():
         print("refused:", "use_per_session_threads must be false" in str(exc))
     """)
     assert out.strip().splitlines()[-1] == "refused: True"
+
+
+def test_configure_global_pool_fixes_the_size_before_any_session():
+    out = _run(_GRAPH + """
+    assert ort_env.configure_global_pool(1) == 1
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        session = ort_env.open_session(blob, threads=2)
+    assert ort_env.global_pool_threads() == 1 and caught
+    print(session.run(None, feed)[0].tolist())
+    """)
+    assert out.strip() == "[0.0, 2.0]"

@@ -20,7 +20,7 @@ import warnings
 
 import onnxruntime as ort
 
-__all__ = ["global_pool_threads", "open_session", "session_options"]
+__all__ = ["configure_global_pool", "global_pool_threads", "open_session", "session_options"]
 
 _lock = threading.Lock()
 _pool_threads: int | None = None  # None: no global pool created yet
@@ -40,6 +40,11 @@ def _ensure_global_pool(threads: int | None) -> int:
             warnings.warn(f"onnxruntime's global thread pool already has {_pool_threads or 'default'} threads; "
                           f"the request for {wanted} is ignored (the pool is process-wide)", stacklevel=3)
         return _pool_threads
+
+
+def configure_global_pool(threads: int | None) -> int:
+    """Create the process's pool now with ``threads`` (before any library code opens a session)."""
+    return _ensure_global_pool(threads)
 
 
 def global_pool_threads() -> int | None:
