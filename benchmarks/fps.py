@@ -12,10 +12,15 @@ Prints a markdown table and writes JSON. What every number includes:
   read really runs.
 * ``torch_ms_per_object``: ``MemPose.forward`` in eval mode (frozen memory), the reference, on a
   K-object batch, including its torch FPS chain, divided by K. ``torch.set_num_threads(T)``.
-* ``onnx_fp32_ms_per_object`` / ``onnx_int8_ms_per_object`` / ``openvino_fp32_ms_per_object``:
-  ``PoseSession.predict`` on the same batch (NumPy FPS chain, encoder graph, memory, read graph,
-  pose-head graph), divided by K. int8 is null unless ``--int8`` (the export's ``--int8`` graphs);
-  OpenVINO is null unless ``--openvino`` and it is installed.
+* ``onnx_fp32_ms_per_object`` / ``onnx_int8_ms_per_object`` / ``openvino_fp32_ms_per_object`` /
+  ``openvino_bf16_ms_per_object``: ``PoseSession.predict`` on the same batch (NumPy FPS chain,
+  encoder graph, memory, read graph, pose-head graph), divided by K. int8 is null unless ``--int8``
+  (the export's ``--int8`` graphs); OpenVINO is null unless ``--openvino`` and it is installed;
+  its bf16 contender compiles the encoder in bfloat16 (AMX / AVX512-BF16; f32 elsewhere).
+* ``accuracy_vs_fp32``: for every contender that is not fp32, pose differences against the
+  onnxruntime fp32 session on ``--accuracy-objects`` rendered test objects (``compare_sessions``,
+  the export's int8 check): rotation (deg), translation and size (cm), and the fraction within 1 deg
+  and 0.5 cm. ``encoder_gflops_effective``: the fp32 FLOP count over each contender's encoder time.
 * Contenders alternate batch by batch after 2 warm-up batches, with a 50 ms pause between calls:
   onnxruntime's pool threads spin for a moment after a run and would otherwise slow whatever runs
   next. Medians over F batches; ``*_spread_ms`` gives min and max.
@@ -51,6 +56,7 @@ import torch
 from mempose.data.preprocess import instance_inputs, prepare_depth
 from mempose.export.exporter import export_model
 from mempose.export.flops import count_graph_flops
+from mempose.export.quantize import compare_sessions
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
@@ -58,6 +64,8 @@ from mempose.runtime.ort_env import configure_global_pool, open_session
 from mempose.runtime.run import Runner, open_source
 from mempose.runtime.session import PoseSession
 
+CONTENDERS = {"onnx_fp32": "onnxruntime fp32", "onnx_int8": "onnxruntime int8",
+              "openvino_fp32": "OpenVINO fp32", "openvino_bf16": "OpenVINO bf16 encoder"}
 PAUSE_S = 0.05  # lets onnxruntime's spinning pool threads go idle before the next contender
 
 
@@ -177,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
     parser.add_argument("--int8", action="store_true", help="also export and time the int8 graphs")
     parser.add_argument("--openvino", action="store_true", help="also time the OpenVINO backend")
+    parser.add_argument("--accuracy-objects", type=int, default=32,
+                        help="rendered objects on which int8 / bf16 poses are compared with fp32 (0: skip)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -212,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.openvino:
         try:
             sessions["openvino_fp32"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino")
+            sessions["openvino_bf16"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino",
+                                                    precision="bf16")
         except ImportError as exc:
             print(f"OpenVINO not measured: {exc}")
 
@@ -264,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         "onnx_fp32_ms_per_object": per_object("onnx_fp32"),
         "onnx_int8_ms_per_object": per_object("onnx_int8"),
         "openvino_fp32_ms_per_object": per_object("openvino_fp32"),
+        "openvino_bf16_ms_per_object": per_object("openvino_bf16"),
         "spread_ms_per_object": {name: spread(name) for name in times if times[name]},
         "ms_per_frame": median_ms(frame_s),
         "frames_per_second": 1.0 / float(np.median(frame_s)),
@@ -282,7 +295,16 @@ def main(argv: list[str] | None = None) -> int:
         "first_pose_s": first_pose_seconds(report.out_dir, args.threads, sample),
     }
     result["encoder_fraction_of_ceiling"] = result["encoder_gflops_achieved"] / result["gemm_gflops_ceiling"]
-    for name in ("onnx_fp32", "onnx_int8", "openvino_fp32"):
+    result["encoder_gflops_effective"] = {name: flops.gflop * k / (float(np.median([st["encoder"] for st in sl])) / 1e3)
+                                          for name, sl in stages.items() if sl}
+    result["accuracy_vs_fp32"] = {}
+    if args.accuracy_objects > 0:
+        for name, session in sessions.items():
+            if name != "onnx_fp32":
+                record = compare_sessions(fp32, session, objects=args.accuracy_objects)
+                record.pop("per_object")
+                result["accuracy_vs_fp32"][name] = record
+    for name in CONTENDERS:
         value = result[f"{name}_ms_per_object"]
         result[f"{name}_speedup_vs_torch"] = result["torch_ms_per_object"] / value if value else None
 
@@ -294,8 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|")
     print(f"| torch eager fp32 (reference) | {cell(result['torch_ms_per_object'])} | "
           f"{cell(spread('torch')[0])}-{cell(spread('torch')[1])} | 1.00x |")
-    for name, label in (("onnx_fp32", "onnxruntime fp32"), ("onnx_int8", "onnxruntime int8"),
-                        ("openvino_fp32", "OpenVINO fp32")):
+    for name, label in CONTENDERS.items():
         if result[f"{name}_ms_per_object"] is not None:
             lo, hi = spread(name)
             print(f"| {label} | {cell(result[f'{name}_ms_per_object'])} | {cell(lo)}-{cell(hi)} | "
@@ -309,7 +330,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{100 * result['encoder_fraction_of_ceiling']:.0f} % of the measured fp32 GEMM ceiling "
           f"{result['gemm_gflops_ceiling']:.0f} GFLOP/s ("
           + ", ".join(f"{lib} {v:.0f}" for lib, v in ceilings.items()) + ")")
+    effective = ", ".join(f"{CONTENDERS[n]} {v:.0f}" for n, v in result["encoder_gflops_effective"].items())
+    print(f"encoder, effective GFLOP/s (fp32 FLOP count / encoder time): {effective}")
     print(f"process start to first pose: {result['first_pose_s']:.2f} s")
+    if result["accuracy_vs_fp32"]:
+        print("\n| poses vs onnxruntime fp32 | objects | rotation deg median / max | translation cm median / max "
+              "| within 1 deg and 0.5 cm |")
+        print("|---|---:|---:|---:|---:|")
+        for name, acc in result["accuracy_vs_fp32"].items():
+            rot, trans = acc["rotation_deg"], acc["translation_cm"]
+            print(f"| {CONTENDERS[name]} | {acc['objects']} | {rot['median']:.3f} / {rot['max']:.3f} | "
+                  f"{trans['median']:.4f} / {trans['max']:.4f} | {100 * acc['fraction_within']:.1f} % |")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0

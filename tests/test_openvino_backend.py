@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.run import main as run_main
 from mempose.runtime.session import PoseSession
 
+SHIPPED_TINY = Path(__file__).resolve().parents[1] / "models" / "tiny.pt"
 POSE_FIELDS = ("rotation", "translation", "size", "kpt_nocs", "keypoints")
 
 
@@ -117,3 +120,34 @@ def test_mempose_run_without_openvino_exits_2(tiny_dir, tmp_path, monkeypatch, c
                      "--backend", "openvino", "--no-progress"])
     assert code == 2
     assert "pip install openvino" in capsys.readouterr().err
+
+
+def test_bf16_needs_the_openvino_backend_and_is_not_offered_by_mempose_run(tiny_dir):
+    with pytest.raises(ValueError, match="bf16.*needs backend 'openvino'"):
+        PoseSession(tiny_dir[1], precision="bf16")
+    with pytest.raises(SystemExit):
+        run_main(["--images", "x", "--model", str(tiny_dir[1]), "--precision", "bf16"])
+
+
+def test_bf16_encoder_of_the_trained_model_is_compiled_bf16_and_its_pose_error_measured(tmp_path):
+    """The shipped trained tiny model: OpenVINO's bf16 encoder against onnxruntime fp32 on rendered
+    objects. Where the CPU has bf16 units the encoder is compiled bf16 (the others f32) and the session
+    warns that its poses fail the tolerance; without them OpenVINO compiles f32, says so, and the
+    poses are the fp32 ones."""
+    ov = pytest.importorskip("openvino")
+    from mempose.export.quantize import compare_sessions
+
+    model_dir = export_model(SHIPPED_TINY, tmp_path / "tiny", verify=False, log=lambda _: None).out_dir
+    has_bf16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bf16 = PoseSession(model_dir, backend="openvino", precision="bf16")
+    messages = [str(w.message) for w in caught]
+    assert any("fails the pose tolerance" in m for m in messages), messages
+    precisions = {name: graph.inference_precision for name, graph in bf16.sessions.items()}
+    assert precisions == {"encoder": "bf16" if has_bf16 else "f32", "memory_read": "f32", "pose_head": "f32"}
+    assert has_bf16 or any("instead of the bf16 hint" in m for m in messages)
+    record = compare_sessions(PoseSession(model_dir), bf16, objects=6)
+    assert record["objects"] == 6 and np.isfinite(record["rotation_deg"]["max"])
+    if not has_bf16:
+        assert record["passed"] and record["rotation_deg"]["max"] < 1e-3

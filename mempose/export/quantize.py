@@ -249,28 +249,26 @@ def _stats(values: np.ndarray) -> dict[str, float]:
             "max": float(np.max(values))}
 
 
-def compare_precisions(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST_OBJECTS,
-                       rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
-                       translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
-                       min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED,
-                       threads: int | None = None) -> dict[str, Any]:
-    """Pose differences fp32 vs int8 of ``model_dir`` (listing int8 graphs) on rendered objects.
+def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST_OBJECTS,
+                     rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
+                     translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
+                     min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED) -> dict[str, Any]:
+    """Pose differences between two :class:`PoseSession` of one model on rendered test objects.
 
-    Returns the accuracy record of the manifest: per-object differences, their median / p95 / max,
-    the fraction within both tolerances and ``passed`` (that fraction >= ``min_fraction``).
+    ``reference`` is the fp32 session, ``candidate`` the one under test (int8 graphs, OpenVINO
+    bf16, ...); both must run frozen memory, so that both see the same bank. Returns the accuracy
+    record: per-object differences, their median / p95 / max, the fraction within both tolerances
+    and ``passed`` (that fraction >= ``min_fraction``).
     """
-    from mempose.runtime.session import PoseSession
-
-    fp32 = PoseSession(model_dir, precision="fp32", threads=threads)
-    int8 = PoseSession(model_dir, precision="int8", threads=threads)
     rotation, translation, size, category = [], [], [], []
-    for batch in rendered_test_batches(objects, fp32.num_points, fp32.image_size, fp32.categories, seed):
+    for batch in rendered_test_batches(objects, reference.num_points, reference.image_size,
+                                       reference.categories, seed):
         args = (batch["rgb"], batch["points"], batch["choose_idx"], batch["category"])
-        ref, got = fp32.predict(*args), int8.predict(*args)
+        ref, got = reference.predict(*args), candidate.predict(*args)
         rotation.append(rotation_angle_deg(ref.rotation, got.rotation))
         translation.append(np.linalg.norm(ref.translation.astype(np.float64) - got.translation, axis=1) * 100)
         size.append(np.linalg.norm(ref.size.astype(np.float64) - got.size, axis=1) * 100)
-        category.extend(fp32.categories[c] for c in batch["category"])
+        category.extend(reference.categories[c] for c in batch["category"])
     rot, trans, sz = np.concatenate(rotation), np.concatenate(translation), np.concatenate(size)
     within = (rot <= rotation_tol_deg) & (trans <= translation_tol_cm)
     fraction = float(within.mean())
@@ -291,10 +289,23 @@ def compare_precisions(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
     }
 
 
-def accuracy_table(accuracy: dict[str, Any]) -> list[str]:
-    """The log lines of an accuracy record."""
+def compare_precisions(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST_OBJECTS,
+                       rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
+                       translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
+                       min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED,
+                       threads: int | None = None) -> dict[str, Any]:
+    """:func:`compare_sessions` of the fp32 and the int8 sessions of ``model_dir`` (listing int8 graphs)."""
+    from mempose.runtime.session import PoseSession
+
+    return compare_sessions(PoseSession(model_dir, precision="fp32", threads=threads),
+                            PoseSession(model_dir, precision="int8", threads=threads),
+                            objects, rotation_tol_deg, translation_tol_cm, min_fraction, seed)
+
+
+def accuracy_table(accuracy: dict[str, Any], label: str = "int8") -> list[str]:
+    """The log lines of an accuracy record (``label``: what was compared with fp32)."""
     crit = accuracy["criterion"]
-    lines = [f"  int8 vs fp32 on {accuracy['objects']} objects ({accuracy['test_set']}):",
+    lines = [f"  {label} vs fp32 on {accuracy['objects']} objects ({accuracy['test_set']}):",
              f"    {'':16s} {'median':>9s} {'p95':>9s} {'max':>9s}"]
     for key, label in (("rotation_deg", "rotation (deg)"), ("translation_cm", "translation (cm)"),
                        ("size_cm", "size (cm)")):

@@ -280,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
                         help="graph runtime (openvino needs the mempose[openvino] extra)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+    # bf16 is left out: it fails the pose tolerance (PoseSession's docstring); benchmarks/fps.py measures it.
+    parser.add_argument("--precision", choices=[p for p in PRECISIONS if p != "bf16"], default="fp32",
                         help="int8: the model's int8 graphs (mempose-export --int8) where it has them")
     parser.add_argument("--strict", action="store_true", help="stop at the first failed frame")
     parser.add_argument("--segmentation", default=None, help="folder of results_*.pkl test-time masks")

@@ -27,7 +27,10 @@ from mempose.runtime.openvino_backend import OpenVinoGraph, open_openvino_graph
 from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
-PRECISIONS = ("fp32", "int8")
+PRECISIONS = ("fp32", "int8", "bf16")
+# bf16 is compiled by OpenVINO for the encoder only (over 95 % of the time); memory read and pose head
+# stay f32, so the regressed pose itself is computed in full precision.
+BF16_GRAPHS = ("encoder",)
 
 
 
@@ -56,8 +59,14 @@ class PoseSession:
         seed: seed of the noise generator used by the memory update when no noise is passed.
         backend: ``onnxruntime`` (default) or ``openvino`` (the optional ``mempose[openvino]`` extra;
             ``threads`` is then each graph's OpenVINO inference thread count).
-        precision: ``fp32`` (default) or ``int8``: the manifest's ``int8`` graph for each graph that
-            has one (``mempose-export --int8``), the fp32 graph for the others.
+        precision: ``fp32`` (default); ``int8``: the manifest's ``int8`` graph for each graph that
+            has one (``mempose-export --int8``), the fp32 graph for the others; ``bf16`` (measured,
+            not for use): the fp32 graphs with OpenVINO compiling the encoder in bfloat16
+            (``backend="openvino"`` only; AMX / AVX512-BF16, elsewhere f32 with a warning). It runs the
+            vits14 encoder 2.6x faster than onnxruntime fp32 on a 2-core Sapphire Rapids, but OpenVINO
+            then computes everything in the graph in bf16, point coordinates and neighbour distances
+            included, and the shipped tiny model's rotations move 15.8 deg (median) from fp32. So it
+            warns, and ``mempose-run`` does not offer it.
     """
 
     def __init__(
@@ -76,6 +85,12 @@ class PoseSession:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if precision == "bf16" and backend != "openvino":
+            raise ValueError("precision 'bf16' needs backend 'openvino' (onnxruntime's CPU provider has no "
+                             "bf16 kernels)")
+        if precision == "bf16":
+            warnings.warn("precision 'bf16' fails the pose tolerance (1 deg / 0.5 cm of fp32); use it to "
+                          "measure speed only", stacklevel=2)
         self.backend = backend
         self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
         self.model_dir = Path(model_dir)
@@ -87,7 +102,8 @@ class PoseSession:
             path = self.manifest.path(self.graph_files[name])
             try:
                 if backend == "openvino":
-                    self.sessions[name] = open_openvino_graph(path, threads)
+                    hint = "bf16" if precision == "bf16" and name in BF16_GRAPHS else "f32"
+                    self.sessions[name] = open_openvino_graph(path, threads, hint)
                 else:
                     self.sessions[name] = open_session(path, threads)
             except ImportError:
