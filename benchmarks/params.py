@@ -7,8 +7,10 @@ For each preset (random weights, built here):
 * **per module**: trainable / frozen / total parameters of every top-level module of MemPose.
   Buffers (BatchNorm statistics, the memory bank) are not parameters and are not counted as such.
 * **per graph**: the parameters each export seam (encoder, memory read, pose head) depends on, found
-  as the parameters that receive a gradient from one call of the seam; the rest (the
-  reconstructor, a training-only branch) is listed as "not exported".
+  as the trainable parameters that receive a gradient from one call of the seam plus the frozen
+  ones of the modules that ran in it; the rest is listed as "not exported" (the reconstructor, a
+  training-only branch; of DINOv2, its 37x37 position table, baked to 16x16 into a buffer, its final
+  norm and mask token).
 * **ONNX**: the graphs exported (without verification) to a temporary directory: initializer
   elements (after the exporter's constant folding, e.g. BatchNorm folded into convolutions, so they
   differ slightly from the torch count) and file sizes in MB, plus ``memory_bank.npz``.
@@ -62,21 +64,31 @@ def _tensors(value) -> list[torch.Tensor]:
 
 
 def params_used_by(model: MemPose, call) -> set[int]:
-    """ids of the parameters that ``call()``'s outputs depend on (they receive a gradient).
+    """ids of the parameters that ``call()``'s outputs depend on.
 
-    Gradients rather than forward hooks: some weights are used without their module's forward
-    running (nn.MultiheadAttention's out_proj, GAFA's reassociated Linear layers).
+    Trainable parameters: those that receive a gradient (rather than forward hooks: some weights are
+    used without their module's forward running, e.g. nn.MultiheadAttention's out_proj and GAFA's
+    reassociated Linear layers). Frozen ones (the DINOv2 backbone runs with gradients disabled, so
+    none reach it): those of every module whose forward ran.
     """
     params = list(model.parameters())
     flags = [p.requires_grad for p in params]
+    ran: set[int] = set()
+
+    def record(module, _inputs, _output):
+        ran.update(id(p) for p in module.parameters(recurse=False))
+
+    hooks = [m.register_forward_hook(record) for m in model.modules()]
     try:
         for p in params:
             p.requires_grad_(True)
             p.grad = None
         outputs = [t for t in _tensors(call()) if t.is_floating_point() and t.requires_grad]
         torch.stack([t.sum() for t in outputs]).sum().backward()
-        return {id(p) for p in params if p.grad is not None}
+        return {id(p) for p, flag in zip(params, flags) if p.grad is not None or (not flag and id(p) in ran)}
     finally:
+        for hook in hooks:
+            hook.remove()
         for p, flag in zip(params, flags):
             p.grad = None
             p.requires_grad_(flag)

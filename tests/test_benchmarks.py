@@ -1,0 +1,56 @@
+"""benchmarks/params.py and benchmarks/fps.py run end to end and report consistent numbers.
+
+Speeds are not asserted (this is a noisy 2-core machine; targets are read off the printed
+numbers), only that every number the README quotes is there, finite and consistent.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str, *args: str) -> str:
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / name), *args], capture_output=True,
+                          text=True, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_params_attributes_every_parameter_once_and_the_frozen_backbone_to_the_encoder(tmp_path):
+    out = tmp_path / "params.json"
+    text = _script("params.py", "--preset", "tiny", "--preset", "vits14", "--no-onnx", "--json", str(out))
+    assert "The paper's Table" in text
+    reports = {rep["preset"]: rep for rep in json.loads(out.read_text())["presets"]}
+    for rep in reports.values():
+        graphs = rep["graphs"]
+        for kind in ("trainable", "frozen", "total"):
+            assert sum(g[kind] for g in graphs.values()) == rep["total"][kind], (rep["preset"], kind)
+        assert graphs["encoder"]["total"] > 0 and graphs["pose_head"]["total"] > 0
+    vits = reports["vits14"]["graphs"]
+    # DINOv2 ViT-S/14 runs frozen inside encoder.onnx: 21.5 M of its 22.06 M weights (not the 37x37
+    # position table, the final norm or the mask token).
+    assert 21.4e6 < vits["encoder"]["frozen"] < 21.6e6
+    assert reports["tiny"]["memory_bank"]["entries"] == 6 * 96
+
+
+def test_fps_benchmark_writes_every_reported_key(tmp_path):
+    out = tmp_path / "fps.json"
+    text = _script("fps.py", "--preset", "tiny", "--objects", "2", "--frames", "2", "--int8",
+                   "--accuracy-objects", "4", "--json", str(out))
+    result = json.loads(out.read_text())
+    for key in ("torch_ms_per_object", "onnx_fp32_ms_per_object", "onnx_int8_ms_per_object", "ms_per_frame",
+                "encoder_gflop_per_object", "encoder_gflops_achieved", "gemm_gflops_ceiling", "first_pose_s",
+                "encoder_fraction_of_ceiling", "memory_share_update"):
+        assert isinstance(result[key], float) and math.isfinite(result[key]) and result[key] > 0, key
+    assert result["openvino_fp32_ms_per_object"] is None  # not asked for
+    assert set(result["stages_ms"]) == {"preprocess", "fps", "encoder", "memory_update", "memory_read",
+                                        "pose_head", "postprocess"}
+    assert result["settings"]["objects_per_batch"] == 2 and result["settings"]["threads"] == 2
+    assert 0.7 < result["encoder_gflop_per_object"] < 0.9  # the tiny preset's counted FLOPs
+    assert result["accuracy_vs_fp32"]["onnx_int8"]["objects"] == 4
+    assert "| onnxruntime int8 |" in text and "process start to first pose" in text
