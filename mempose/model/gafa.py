@@ -87,6 +87,22 @@ def _gather_rows(values: Tensor, idx: Tensor) -> Tensor:
     return group_points(values, idx)
 
 
+def _with_unit_channel(pre_act: Tensor, unit: float) -> Tensor:
+    """Append one channel of constant ``unit`` to a (..., h) tensor of pre-activations (first-layer
+    outputs) -> (..., h + 1)."""
+    return torch.cat([pre_act, pre_act.new_full((*pre_act.shape[:-1], 1), unit)], dim=-1)
+
+
+def _bias_as_column(layer: nn.Linear) -> Tensor:
+    """``[W | b]`` (C_out, C_in + 1): the layer applied to inputs with a trailing constant-1 channel.
+
+    Used after a ReLU whose input got a constant 1 channel (ReLU(1) = 1): the Linear then needs no
+    separate bias Add, which on GAFA's (B, M, M, C) and (B, M, k, C) tensors is a full pass over
+    memory (onnxruntime fuses a bias into MatMul only for 2-D inputs).
+    """
+    return torch.cat([layer.weight, layer.bias.unsqueeze(1)], dim=1)
+
+
 def _pos_mlp(d_model: int, hidden: int) -> nn.Sequential:
     """xyz encoder 3 -> hidden -> C -> C with ReLU between layers (none at the end)."""
     return nn.Sequential(
@@ -194,8 +210,10 @@ class GAFABlock(nn.Module):
         first, relu, last = self.nbr_feat_mlp
         width = point_feats.shape[-1]
         feat_weight, pos_weight = first.weight[:, :width], first.weight[:, width:]
-        pos_last = self.nbr_pos_mlp[-1]
-        pos_hidden = self.nbr_pos_mlp[:-1](nbr_offsets)  # (B, M, k, C): nbr_pos_mlp before its last Linear
+        pos_first, pos_relu1, pos_second, pos_relu2, pos_last = self.nbr_pos_mlp
+        # nbr_pos_mlp before its last Linear, the second Linear's bias carried by a constant channel
+        hidden1 = pos_relu1(_with_unit_channel(pos_first(nbr_offsets), 1.0))  # (B, M, k, hidden + 1)
+        pos_hidden = pos_relu2(torch.matmul(hidden1, _bias_as_column(pos_second).t()))  # (B, M, k, C)
         pos_part = F.linear(pos_hidden, pos_weight @ pos_last.weight, pos_weight @ pos_last.bias + first.bias)
         feat_part = _gather_rows(F.linear(point_feats, feat_weight), knn_idx)
         return last(relu(feat_part + pos_part))
@@ -205,13 +223,17 @@ class GAFABlock(nn.Module):
 
         The MLP ends in a Linear, and the mean over j commutes with it, so it runs on M rows instead
         of M*M (the largest matmul of the block otherwise). The first Linear on ``K_i - K_j`` is
-        ``(W K_i + b) - W K_j``: a broadcast difference of per-keypoint projections. keypoints
-        (B, M, 3) -> (B, M, C).
+        ``(W K_i + b) - W K_j``: a broadcast difference of per-keypoint projections; the second
+        Linear's bias rides on a constant channel (:func:`_bias_as_column`). keypoints (B, M, 3) ->
+        (B, M, C).
         """
         first, relu1, second, relu2, last = self.kpt_rel_pos_mlp
         proj = F.linear(keypoints, first.weight)  # (B, M, hidden)
-        hidden = relu1((proj + first.bias).unsqueeze(2) - proj.unsqueeze(1))  # (B, M, M, hidden): pair (i, j)
-        return last(relu2(second(hidden)).mean(dim=2))
+        # A constant channel (1 for i, 0 for j: difference 1, ReLU 1) carries second's bias.
+        query_side = _with_unit_channel(proj + first.bias, 1.0).unsqueeze(2)  # (B, M, 1, hidden + 1)
+        key_side = _with_unit_channel(proj, 0.0).unsqueeze(1)  # (B, 1, M, hidden + 1)
+        hidden = relu1(query_side - key_side)  # (B, M, M, hidden + 1): pair (i, j)
+        return last(relu2(torch.matmul(hidden, _bias_as_column(second).t())).mean(dim=2))
 
 
 class GeometricAwareFeatureAggregation(nn.Module):

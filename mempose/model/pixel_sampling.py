@@ -17,9 +17,15 @@ Conventions
   align_corners=False)``: output row r reads source row y = (r + 0.5) * h / image_h - 0.5, clamped
   below at 0; the lower tap is floor(y), the upper tap floor(y) + 1 clamped to h - 1; the same for
   columns. For 16 -> 224 that is y = (r + 0.5) / 14 - 0.5.
-* The per-pixel taps depend only on the static sizes, so they are tabulated once: four cell indices
-  and four weights per image pixel. Forward then costs two table gathers, one feature gather and a
-  weighted sum, which export to plain ONNX Gather/Mul/ReduceSum (no GridSample or Resize).
+* The weights depend only on the static sizes and are separable: pixel (r, c) gives cell (y, x) the
+  weight ``row_weight[r, y] * col_weight[c, x]``, with (image_h, h) and (image_w, w) tables of two
+  non-zeros per row (the "hat" of linear interpolation). Forward picks the two rows of each chosen
+  pixel, forms their outer product (B, N, h*w) and multiplies it with the grid (B, h*w, C): one
+  MatMul in the exported graph (no GridSample or Resize), cheaper than gathering four C-wide taps
+  per pixel and weighting them, because the (B, N, 4, C) tap tensor is never written. Cells outside
+  a pixel's four taps get weight 0, so the sum is the bilinear one.
+* :func:`bilinear_tap_table` lists the same weights as four (cell, weight) taps per pixel: the
+  form the tests check against a plain loop.
 """
 from __future__ import annotations
 
@@ -28,7 +34,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor, nn
 
-__all__ = ["GridPixelSampler", "bilinear_tap_table", "sample_grid_at_pixels"]
+__all__ = ["GridPixelSampler", "bilinear_axis_weights", "bilinear_tap_table", "sample_grid_at_pixels"]
 
 
 def _pair(size: int | tuple[int, int]) -> tuple[int, int]:
@@ -60,6 +66,20 @@ def _axis_taps(src_len: int, dst_len: int, cell_stride: int | None = None) -> tu
     upper = (lower + 1).clamp(max=src_len - 1)
     w_upper = src - lower.to(torch.float64)
     return lower, upper, 1.0 - w_upper, w_upper
+
+
+def bilinear_axis_weights(src_len: int, dst_len: int, cell_stride: int | None = None) -> Tensor:
+    """Dense 1-D interpolation weights: (dst_len, src_len) float64, two non-zeros per row summing to 1.
+
+    Row d holds the weights of output d over the source cells (see ``_axis_taps`` for the geometry);
+    at the clamped border both taps are the same cell and their weights add up.
+    """
+    lower, upper, w_lower, w_upper = _axis_taps(src_len, dst_len, cell_stride)
+    table = torch.zeros(dst_len, src_len, dtype=torch.float64)
+    rows = torch.arange(dst_len)
+    table.index_put_((rows, lower), w_lower, accumulate=True)
+    table.index_put_((rows, upper), w_upper, accumulate=True)
+    return table
 
 
 @lru_cache(maxsize=16)
@@ -101,22 +121,19 @@ def bilinear_tap_table(
     return tap_idx.clone(), tap_weight.clone()
 
 
-def _gather_taps(grid_feats: Tensor, tap_idx: Tensor, tap_weight: Tensor, choose_idx: Tensor) -> Tensor:
-    """Weighted sum of the 4 taps of each chosen pixel: -> (B, N, C)."""
+def _sample_separable(grid_feats: Tensor, row_weight: Tensor, col_weight: Tensor, choose_idx: Tensor) -> Tensor:
+    """(B, h*w, C) grid, (image_h, h) / (image_w, w) axis weights, (B, N) pixels -> (B, N, C)."""
     if grid_feats.dim() != 3:
         raise ValueError(f"grid_feats must be (B, h*w, C), got {tuple(grid_feats.shape)}")
     if choose_idx.dim() != 2:
         raise ValueError(f"choose_idx must be (B, N), got {tuple(choose_idx.shape)}")
-    batch, num_cells, channels = grid_feats.shape
-    num_points = choose_idx.shape[1]
-    point_taps = tap_idx[choose_idx]  # (B, N, 4)
-    point_weights = tap_weight[choose_idx].to(grid_feats.dtype)  # (B, N, 4)
-    # One flat gather over all batch items: offset each item's cell indices by b * h*w.
-    batch_offset = torch.arange(batch, device=grid_feats.device, dtype=point_taps.dtype) * num_cells
-    flat_taps = (point_taps + batch_offset.view(-1, 1, 1)).reshape(-1)
-    tap_feats = grid_feats.reshape(-1, channels).index_select(0, flat_taps)
-    tap_feats = tap_feats.reshape(-1, num_points, 4, channels)  # (B, N, 4, C)
-    return (tap_feats * point_weights.unsqueeze(-1)).sum(dim=2)
+    image_w = col_weight.shape[0]
+    rows = torch.div(choose_idx, image_w, rounding_mode="trunc")  # indices are >= 0: trunc == floor
+    cols = choose_idx - rows * image_w
+    pixel_rows = row_weight.to(grid_feats.dtype)[rows]  # (B, N, h)
+    pixel_cols = col_weight.to(grid_feats.dtype)[cols]  # (B, N, w)
+    weights = (pixel_rows.unsqueeze(-1) * pixel_cols.unsqueeze(-2)).flatten(2)  # (B, N, h*w), row-major cells
+    return torch.matmul(weights, grid_feats)
 
 
 def _check_cells(grid_feats: Tensor, grid_hw: tuple[int, int]) -> None:
@@ -149,15 +166,12 @@ def sample_grid_at_pixels(
         (B, N, C) features, dtype and device of ``grid_feats``.
     """
     grid_hw = _pair(grid_hw)
+    image_hw = _pair(image_size)
     _check_cells(grid_feats, grid_hw)
-    tap_idx, tap_weight = _cached_table(grid_hw, _pair(image_size))
     device = grid_feats.device
-    return _gather_taps(
-        grid_feats,
-        tap_idx.to(device),
-        tap_weight.to(device=device, dtype=grid_feats.dtype),
-        choose_idx.to(device),
-    )
+    row_weight = bilinear_axis_weights(grid_hw[0], image_hw[0]).to(device)
+    col_weight = bilinear_axis_weights(grid_hw[1], image_hw[1]).to(device)
+    return _sample_separable(grid_feats, row_weight, col_weight, choose_idx.to(device))
 
 
 class GridPixelSampler(nn.Module):
@@ -167,8 +181,8 @@ class GridPixelSampler(nn.Module):
         grid_hw: (h, w) of the coarse grid (16x16 for DINOv2 at 224, 28x28 for a stride-8 CNN).
         image_size: side of the square image (or (image_h, image_w)); 224 in AG-Pose.
 
-    Buffers (non-persistent, derived from the sizes): ``tap_idx`` (image_h*image_w, 4) int64 and
-    ``tap_weight`` (image_h*image_w, 4) float32; they follow ``.to(device)``.
+    Buffers (non-persistent, derived from the sizes): ``row_weight`` (image_h, h) and ``col_weight``
+    (image_w, w) float32 axis weights (:func:`bilinear_axis_weights`); they follow ``.to(device)``.
 
     forward(grid_feats (B, h*w, C), choose_idx (B, N) int64) -> (B, N, C).
     """
@@ -183,13 +197,14 @@ class GridPixelSampler(nn.Module):
         self.grid_hw = _pair(grid_hw)
         self.image_hw = _pair(image_size)
         self.cell_stride = cell_stride
-        tap_idx, tap_weight = bilinear_tap_table(self.grid_hw, self.image_hw, cell_stride)
-        self.register_buffer("tap_idx", tap_idx, persistent=False)
-        self.register_buffer("tap_weight", tap_weight.to(torch.float32), persistent=False)
+        row_weight = bilinear_axis_weights(self.grid_hw[0], self.image_hw[0], cell_stride)
+        col_weight = bilinear_axis_weights(self.grid_hw[1], self.image_hw[1], cell_stride)
+        self.register_buffer("row_weight", row_weight.to(torch.float32), persistent=False)
+        self.register_buffer("col_weight", col_weight.to(torch.float32), persistent=False)
 
     def forward(self, grid_feats: Tensor, choose_idx: Tensor) -> Tensor:
         _check_cells(grid_feats, self.grid_hw)
-        return _gather_taps(grid_feats, self.tap_idx, self.tap_weight, choose_idx)
+        return _sample_separable(grid_feats, self.row_weight, self.col_weight, choose_idx)
 
     def extra_repr(self) -> str:
         return f"grid_hw={self.grid_hw}, image_size={self.image_hw}, cell_stride={self.cell_stride}"
