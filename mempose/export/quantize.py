@@ -17,9 +17,9 @@ least 95 % of the objects are within 1 degree AND 0.5 cm; otherwise they are rem
 directory stays as it was) unless ``force``. The manifest lists them under the optional top-level
 key ``"int8"`` (graph files, options, accuracy) and hashes them in ``"files"``.
 
-Decisions, measured on this machine (AMD EPYC, AVX2 + FMA, no VNNI; onnxruntime 1.32, 2 threads,
-batch 4 random valid inputs, random weights, 3 warm-up runs then the median of 15 runs alternating
-fp32 and int8; int8 = MatMul nodes quantized, reduce_range, as shipped)::
+Decisions, measured on two 2-core machines (onnxruntime 1.32, 2 threads, batch 4, random weights).
+First an AMD EPYC with AVX2 + FMA only (no VNNI): 3 warm-up runs then the median of 15 runs
+alternating fp32 and int8; int8 = MatMul nodes quantized, reduce_range, as shipped::
 
     graph (preset)          fp32 ms   int8 ms   fp32/int8   file MB fp32 -> int8
     encoder (tiny)            131.6     132.6     0.99         4.6 -> 4.3
@@ -28,6 +28,19 @@ fp32 and int8; int8 = MatMul nodes quantized, reduce_range, as shipped)::
     encoder (vits14)         1165.8    1164.4     1.00       113.7 -> 39.7
     memory_read (vits14)        2.35      2.60    0.91         0.8 -> 0.2
     pose_head (vits14)         35.8      36.1     0.99        17.5 -> 6.2
+
+Then the Sapphire Rapids-class Xeon of ``cpu_baseline.md`` (AVX512-VNNI, AMX-INT8), medians over 8
+batches of ``benchmarks/fps.py`` (rendered objects, the same batches for both)::
+
+    graph (preset)          fp32 ms   int8 ms   fp32/int8
+    encoder (tiny)             64.7      67.1     0.96
+    encoder (vits14)          390.1     248.2     1.57
+    memory_read (vits14)        1.60      1.59    1.00
+    pose_head (vits14)         12.0      12.7     0.95
+
+With AMX the DINOv2 and keypoint-detector MatMuls run several times faster in int8; what is left of
+the vits14 encoder (ball queries, gathers, GAFA's memory-bound element-wise work) is not quantized,
+hence 1.57x for the graph. The tiny encoder is mostly such work and gains nothing.
 
 * Without VNNI, MLAS's u8s8 GEMM (``vpmaddubsw`` + ``vpmaddwd``) is no faster than its fp32 FMA
   GEMM: a lone 1028x384x1536 MatMul ran 14.1 ms fp32 (86 GFLOP/s) vs 14.8 ms int8, and dynamic

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["AttnBlock", "InstanceAdaptiveKeypointDetector", "cosine_heatmap"]
@@ -92,18 +93,20 @@ class AttnBlock(nn.Module):
             nn.Linear(ffn_dim, d_model),
         )
 
-    def forward(self, queries: Tensor, point_feats: Tensor) -> Tensor:
+    def forward(self, queries: Tensor, point_feats: Tensor, point_feats_t: Tensor | None = None) -> Tensor:
         """
         Args:
             queries: (B, M, C) keypoint queries.
             point_feats: (B, N, C) fused point features (keys and values).
+            point_feats_t: optional ``point_feats.transpose(1, 2)`` (B, C, N), shared by the blocks.
 
         Returns:
             (B, M, C) refined queries.
         """
+        if point_feats_t is None:
+            point_feats_t = point_feats.transpose(1, 2)
         normed = self.norm1(queries)
-        attended, _ = self.cross_attn(normed, point_feats, point_feats, need_weights=False)
-        queries = queries + self.dropout1(attended)
+        queries = queries + self.dropout1(self._cross_attend(normed, point_feats_t))
 
         normed = self.norm2(queries)
         attended, _ = self.self_attn(normed, normed, normed, need_weights=False)
@@ -111,6 +114,30 @@ class AttnBlock(nn.Module):
 
         queries = queries + self.dropout3(self.ffn(self.norm3(queries)))
         return queries
+
+    def _cross_attend(self, normed: Tensor, point_feats_t: Tensor) -> Tensor:
+        """``self.cross_attn(normed, F, F)`` computed from the transposed point features.
+
+        With keys and values projected as ``W (B, C, N)``, the head split is a free reshape of the
+        channel axis: no per-block transposes of the (B, N, C) keys and values, which is what
+        ``nn.MultiheadAttention`` exports (seq-first layout, in-projection and head split). Same
+        parameters (``in_proj_weight``, ``in_proj_bias``, ``out_proj``) and same function.
+
+        normed (B, M, C), point_feats_t (B, C, N) -> (B, M, C).
+        """
+        mha = self.cross_attn
+        batch, num_queries, width = normed.shape
+        heads = mha.num_heads
+        head_dim = width // heads
+        weight, bias = mha.in_proj_weight, mha.in_proj_bias
+        query = F.linear(normed, weight[:width], bias[:width])
+        query = query.reshape(batch, num_queries, heads, head_dim).transpose(1, 2)  # (B, h, M, d)
+        key_value_t = torch.matmul(weight[width:], point_feats_t) + bias[width:].unsqueeze(-1)  # (B, 2C, N)
+        key_t, value_t = key_value_t.reshape(batch, 2, heads, head_dim, -1).unbind(1)  # each (B, h, d, N)
+        scores = torch.matmul(query, key_t) * head_dim**-0.5  # (B, h, M, N)
+        attn = F.dropout(torch.softmax(scores, dim=-1), p=mha.dropout, training=self.training)
+        mixed = torch.matmul(attn, value_t.transpose(-1, -2))  # (B, h, M, d)
+        return mha.out_proj(mixed.transpose(1, 2).reshape(batch, num_queries, width))
 
 
 class InstanceAdaptiveKeypointDetector(nn.Module):
@@ -159,8 +186,9 @@ class InstanceAdaptiveKeypointDetector(nn.Module):
             heatmap: (B, M, N) H, rows sum to 1 over the points.
         """
         queries = self.kpt_queries.unsqueeze(0).expand(point_feats.shape[0], -1, -1)
+        point_feats_t = point_feats.transpose(1, 2)  # (B, C, N): one transpose for every block's keys
         for block in self.blocks:
-            queries = block(queries, point_feats)
+            queries = block(queries, point_feats, point_feats_t)
         heatmap = cosine_heatmap(queries, point_feats, self.temperature)
         keypoints = torch.matmul(heatmap, points)
         kpt_feats = torch.matmul(heatmap, point_feats)

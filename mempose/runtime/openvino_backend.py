@@ -22,10 +22,26 @@ vits14  303-306      285-288       318-323      300-302       ORT 0.77-0.85, OV 
 tiny: medians of a quiet run. vits14: best of 7 in each of three runs, because other jobs shared
 the 2 cores (medians swung 2x; the paired per-frame OV/ORT median ratio was 0.85-0.93 in each run). Under
 that contention OV slowed less than ORT. Poses agree within 1e-6. ``import openvino`` 0.25-0.45 s
-(onnxruntime 0.13-0.27 s). The bf16 hint is accepted but this CPU has no bf16 units, so OpenVINO
-compiles f32 anyway (``inference_precision`` reads back f32, same speed). OpenVINO is 14-16 %
-faster on tiny and 5-6 % on vits14; onnxruntime stays the default since openvino is not a core
-dependency.
+(onnxruntime 0.13-0.27 s). On that CPU the bf16 hint falls back to f32 (no bf16 units).
+
+On the 2-core Sapphire Rapids-class Xeon of ``cpu_baseline.md`` (AMX-BF16), medians over 8 batches
+of 4 rendered objects in ``benchmarks/fps.py``, encoder graph, ms per batch:
+
+======  ===========  ============  =============  ==============================
+preset  ORT fp32     OV f32        OV bf16        encoder session creation (s)
+======  ===========  ============  =============  ==============================
+tiny    64.7         71.2          59.4
+vits14  390.1        396.9         162.5          ORT 0.48, OV f32 1.49, bf16 2.36
+======  ===========  ============  =============  ==============================
+
+f32 OpenVINO is no faster than onnxruntime there. bf16 runs the vits14 encoder 2.4x faster, but
+OpenVINO then computes the whole graph in bf16 (8-bit mantissa), point coordinates, centroid and
+neighbour distances included: on the shipped *trained* tiny model the poses move 14.8 deg (rotation,
+median) and 2 m (translation, median) from fp32, so it fails the 1 deg / 0.5 cm tolerance on every
+object (random-weight vits14 stays within it, which says nothing). Marking the geometric nodes
+``disable_fp16_compression`` from Python changed nothing with openvino 2026.5. So bf16 is measured
+(``PoseSession(precision="bf16")`` warns) but not offered by ``mempose-run``, and onnxruntime stays
+the default backend.
 """
 from __future__ import annotations
 

@@ -63,9 +63,10 @@ class PoseSession:
             has one (``mempose-export --int8``), the fp32 graph for the others; ``bf16`` (measured,
             not for use): the fp32 graphs with OpenVINO compiling the encoder in bfloat16
             (``backend="openvino"`` only; AMX / AVX512-BF16, elsewhere f32 with a warning). It runs the
-            vits14 encoder 2.6x faster than onnxruntime fp32 on a 2-core Sapphire Rapids, but OpenVINO
+            vits14 encoder 2.4x faster than onnxruntime fp32 on a 2-core Sapphire Rapids, but OpenVINO
             then computes everything in the graph in bf16, point coordinates and neighbour distances
-            included, and the shipped tiny model's rotations move 15.8 deg (median) from fp32. So it
+            included, and the shipped trained tiny model's poses move about 15 deg (rotation, median)
+            and metres (translation) from fp32 (:mod:`mempose.runtime.openvino_backend`). So it
             warns, and ``mempose-run`` does not offer it.
     """
 
