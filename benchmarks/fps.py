@@ -16,7 +16,8 @@ Prints a markdown table and writes JSON. What every number includes:
   ``openvino_bf16_ms_per_object``: ``PoseSession.predict`` on the same batch (NumPy FPS chain,
   encoder graph, memory, read graph, pose-head graph), divided by K. int8 is null unless ``--int8``
   (the export's ``--int8`` graphs); OpenVINO is null unless ``--openvino`` and it is installed;
-  its bf16 contender compiles the encoder in bfloat16 (AMX / AVX512-BF16; f32 elsewhere).
+  its bf16 contender compiles the encoder's image backbone in bfloat16 (AMX / AVX512-BF16; f32
+  elsewhere) and the rest of the encoder, memory read and pose head in f32.
 * ``accuracy_vs_fp32``: for every contender that is not fp32, pose differences against the
   onnxruntime fp32 session on ``--accuracy-objects`` rendered test objects (``compare_sessions``,
   the export's int8 check): rotation (deg), translation and size (cm), and the fraction within 1 deg
@@ -65,7 +66,7 @@ from mempose.runtime.run import Runner, open_source
 from mempose.runtime.session import PoseSession
 
 CONTENDERS = {"onnx_fp32": "onnxruntime fp32", "onnx_int8": "onnxruntime int8",
-              "openvino_fp32": "OpenVINO fp32", "openvino_bf16": "OpenVINO bf16 encoder"}
+              "openvino_fp32": "OpenVINO fp32", "openvino_bf16": "OpenVINO bf16 backbone"}
 PAUSE_S = 0.05  # lets onnxruntime's spinning pool threads go idle before the next contender
 
 

@@ -122,18 +122,44 @@ def test_mempose_run_without_openvino_exits_2(tiny_dir, tmp_path, monkeypatch, c
     assert "pip install openvino" in capsys.readouterr().err
 
 
-def test_bf16_needs_the_openvino_backend_and_is_not_offered_by_mempose_run(tiny_dir):
+def test_bf16_needs_the_openvino_backend(tiny_dir, tmp_path, capsys):
     with pytest.raises(ValueError, match="bf16.*needs backend 'openvino'"):
         PoseSession(tiny_dir[1], precision="bf16")
-    with pytest.raises(SystemExit):
-        run_main(["--images", "x", "--model", str(tiny_dir[1]), "--precision", "bf16"])
+    frames = tmp_path / "frames"
+    assert synth_main(["--out", str(frames), "--frames", "1", "--seed", "3", "--split", "test",
+                       "--no-progress"]) == 0
+    code = run_main(["--images", str(frames), "--model", str(tiny_dir[1]), "--out", str(tmp_path / "out"),
+                     "--precision", "bf16", "--no-progress"])
+    assert code == 2
+    assert "--precision bf16 needs --backend openvino" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "poses.jsonl").exists()
 
 
-def test_bf16_encoder_of_the_trained_model_is_compiled_bf16_and_its_pose_error_measured(tmp_path):
-    """The shipped trained tiny model: OpenVINO's bf16 encoder against onnxruntime fp32 on rendered
-    objects. Where the CPU has bf16 units the encoder is compiled bf16 (the others f32) and the session
-    warns that its poses fail the tolerance; without them OpenVINO compiles f32, says so, and the
-    poses are the fp32 ones."""
+def test_split_graph_runs_like_the_whole_graph_and_refuses_a_missing_node(tiny_dir):
+    pytest.importorskip("openvino")
+    from mempose.runtime.openvino_backend import open_openvino_graph, open_openvino_split_graph
+
+    model, model_dir = tiny_dir
+    path = model_dir / "encoder.onnx"
+    whole = open_openvino_graph(path, 2)
+    split = open_openvino_split_graph(path, 2, "/image_branch/sampler/MatMul", 1, head_hint="f32", tail_hint="f32")
+    assert [p.name for p in split.get_inputs()] == [p.name for p in whole.get_inputs()]
+    assert [p.name for p in split.get_outputs()] == [p.name for p in whole.get_outputs()]
+    assert [p.name for p in split.head.get_inputs()] == ["rgb"]
+    inputs = random_valid_inputs(model, 2, np.random.default_rng(7))
+    feeds = {k: inputs[k] for k in ("rgb", "points", "choose_idx")}
+    for level, idx in enumerate(fps_index_chain(inputs["points"], model.config.sa_npoints)):
+        feeds[f"fps_idx{level}"] = idx
+    for got, want in zip(split.run(None, feeds), whole.run(None, feeds)):
+        np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="no node named 'nope'"):
+        open_openvino_split_graph(path, 2, "nope", 0)
+
+
+def test_bf16_backbone_of_the_trained_model_keeps_poses_within_the_tolerances(tmp_path):
+    """The shipped trained tiny model: OpenVINO with the image backbone in bf16 (the rest f32)
+    against onnxruntime fp32 on rendered objects, with the export's int8 criterion (95 % within
+    1 deg and 0.5 cm). On a CPU without bf16 units OpenVINO compiles f32 and says so."""
     ov = pytest.importorskip("openvino")
     from mempose.export.quantize import compare_sessions
 
@@ -142,12 +168,12 @@ def test_bf16_encoder_of_the_trained_model_is_compiled_bf16_and_its_pose_error_m
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         bf16 = PoseSession(model_dir, backend="openvino", precision="bf16")
-    messages = [str(w.message) for w in caught]
-    assert any("fails the pose tolerance" in m for m in messages), messages
     precisions = {name: graph.inference_precision for name, graph in bf16.sessions.items()}
-    assert precisions == {"encoder": "bf16" if has_bf16 else "f32", "memory_read": "f32", "pose_head": "f32"}
-    assert has_bf16 or any("instead of the bf16 hint" in m for m in messages)
-    record = compare_sessions(PoseSession(model_dir), bf16, objects=6)
-    assert record["objects"] == 6 and np.isfinite(record["rotation_deg"]["max"])
-    if not has_bf16:
-        assert record["passed"] and record["rotation_deg"]["max"] < 1e-3
+    assert precisions == {"encoder": ("bf16" if has_bf16 else "f32") + "+f32", "memory_read": "f32",
+                          "pose_head": "f32"}
+    assert has_bf16 or any("instead of the bf16 hint" in str(w.message) for w in caught)
+    record = compare_sessions(PoseSession(model_dir), bf16, objects=12)
+    assert record["objects"] == 12
+    assert record["passed"], record["rotation_deg"]
+    # measured with AMX: rotation max 0.026 deg, translation max 0.005 cm
+    assert record["rotation_deg"]["max"] < 0.2 and record["translation_cm"]["max"] < 0.05

@@ -34,14 +34,17 @@ tiny    64.7         71.2          59.4
 vits14  390.1        396.9         162.5          ORT 0.48, OV f32 1.49, bf16 2.36
 ======  ===========  ============  =============  ==============================
 
-f32 OpenVINO is no faster than onnxruntime there. bf16 runs the vits14 encoder 2.4x faster, but
-OpenVINO then computes the whole graph in bf16 (8-bit mantissa), point coordinates, centroid and
-neighbour distances included: on the shipped *trained* tiny model the poses move 14.8 deg (rotation,
-median) and 2 m (translation, median) from fp32, so it fails the 1 deg / 0.5 cm tolerance on every
-object (random-weight vits14 stays within it, which says nothing). Marking the geometric nodes
-``disable_fp16_compression`` from Python changed nothing with openvino 2026.5. So bf16 is measured
-(``PoseSession(precision="bf16")`` warns) but not offered by ``mempose-run``, and onnxruntime stays
-the default backend.
+f32 OpenVINO is no faster than onnxruntime there. bf16 for the whole encoder runs it 2.4x faster,
+but OpenVINO then computes everything in bf16 (8-bit mantissa), point coordinates, centroid and
+neighbour distances included: the shipped *trained* tiny model's poses moved 14.8 deg (rotation,
+median) and 2 m (translation, median) from fp32 (random-weight vits14 stayed within the tolerance,
+which says nothing). Marking the geometric nodes ``disable_fp16_compression`` from Python changed
+nothing with openvino 2026.5. Hence :func:`open_openvino_split_graph`: the encoder is cut at the
+image backbone's feature grid into a bf16 head (the backbone) and an f32 tail (pixel sampling,
+PointNet++, keypoints, GAFA), one compiled model each, run back to back. Measured with that split
+(trained tiny on 32 rendered objects): rotation max 0.026 deg, translation max 0.005 cm from fp32;
+vits14 69.1 ms per object vs onnxruntime fp32 107.2 and int8 69.9 (same run). onnxruntime stays the
+default backend: openvino is an optional dependency and compiles slower (first pose later).
 """
 from __future__ import annotations
 
@@ -52,7 +55,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["OpenVinoGraph", "PortName", "open_openvino_graph", "PRECISION_HINTS"]
+__all__ = ["OpenVinoGraph", "OpenVinoSplitGraph", "PortName", "open_openvino_graph",
+           "open_openvino_split_graph", "PRECISION_HINTS"]
 
 # Accepted ``precision_hint`` values -> OpenVINO element type names.
 PRECISION_HINTS = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
@@ -125,20 +129,128 @@ def open_openvino_graph(path: str | os.PathLike, threads: int | None, precision_
         ImportError: openvino is not installed (the message says how to install it).
         ValueError: unknown ``precision_hint``.
     """
+    _check_hint(precision_hint)
+    ov = _import_openvino()
+    source = str(path)
+    core = ov.Core()
+    return _compile(ov, core, core.read_model(source), source, threads, precision_hint)
+
+
+def _check_hint(precision_hint: str) -> None:
     if precision_hint not in PRECISION_HINTS:
         raise ValueError(f"precision_hint must be one of {sorted(PRECISION_HINTS)}, got {precision_hint!r}")
-    ov = _import_openvino()
+
+
+def _compile(ov: Any, core: Any, model: Any, source: str, threads: int | None, precision_hint: str) -> OpenVinoGraph:
+    """Compile a read (or built) OpenVINO model for the CPU in latency mode with a precision hint."""
     config: dict[Any, Any] = {
         ov.properties.hint.performance_mode: ov.properties.hint.PerformanceMode.LATENCY,
         ov.properties.hint.inference_precision: getattr(ov.Type, PRECISION_HINTS[precision_hint]),
     }
     if threads:
         config[ov.properties.inference_num_threads] = int(threads)
-    source = str(path)
-    core = ov.Core()
-    compiled = core.compile_model(core.read_model(source), "CPU", config)
+    compiled = core.compile_model(model, "CPU", config)
     effective = compiled.get_property(ov.properties.hint.inference_precision).get_type_name()
     if effective != PRECISION_HINTS[precision_hint]:
         warnings.warn(f"{source}: OpenVINO's CPU plugin runs {effective} instead of the {precision_hint} hint "
-                      f"(the processor lacks native {precision_hint})", stacklevel=2)
+                      f"(the processor lacks native {precision_hint})", stacklevel=3)
     return OpenVinoGraph(compiled, source, effective)
+
+
+class OpenVinoSplitGraph:
+    """One ONNX graph compiled as two OpenVINO models in different precisions, run back to back.
+
+    The ``head`` model computes one intermediate tensor from some of the graph inputs (e.g. the
+    image backbone's feature grid from ``rgb``); the ``tail`` model computes every graph output from
+    the other inputs plus that tensor. Same interface as :class:`OpenVinoGraph`: inputs and outputs
+    are the original graph's, in its order.
+    """
+
+    def __init__(self, head: OpenVinoGraph, tail: OpenVinoGraph, link: str, inputs: list[PortName],
+                 outputs: list[PortName], path: str) -> None:
+        self.head, self.tail, self.link, self.path = head, tail, link, path
+        self._inputs, self._outputs = inputs, outputs
+        self._head_inputs = [p.name for p in head.get_inputs()]
+        self._tail_inputs = [p.name for p in tail.get_inputs() if p.name != link]
+        self.inference_precision = f"{head.inference_precision}+{tail.inference_precision}"
+
+    def get_inputs(self) -> list[PortName]:
+        return list(self._inputs)
+
+    def get_outputs(self) -> list[PortName]:
+        return list(self._outputs)
+
+    def run(self, output_names: list[str] | None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """As :meth:`OpenVinoGraph.run`."""
+        wanted = [port.name for port in self._inputs]
+        if sorted(feeds) != sorted(wanted):
+            raise ValueError(f"{self.path}: feeds {sorted(feeds)} do not match the graph inputs {wanted}")
+        (linked,) = self.head.run(None, {name: feeds[name] for name in self._head_inputs})
+        tail_feeds = {name: feeds[name] for name in self._tail_inputs}
+        tail_feeds[self.link] = np.ascontiguousarray(linked)
+        return self.tail.run(output_names, tail_feeds)
+
+
+def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, consumer: str, input_index: int,
+                              head_hint: str = "bf16", tail_hint: str = "f32") -> OpenVinoSplitGraph:
+    """Compile ``path`` split at input ``input_index`` of the node named ``consumer``.
+
+    The tensor feeding that input becomes the head model's only output and a new input of the tail
+    model (named ``<consumer>:<input_index>``); the head keeps the graph inputs it needs, which must
+    not be needed by the tail. Each part is compiled like :func:`open_openvino_graph` with its own
+    precision hint.
+
+    Raises:
+        ValueError: no node named ``consumer``, or the split does not separate the graph inputs.
+    """
+    _check_hint(head_hint)
+    _check_hint(tail_hint)
+    ov = _import_openvino()
+    source = str(path)
+    core = ov.Core()
+    original = core.read_model(source)
+    head_model, tail_model = original.clone(), original.clone()
+
+    def link_output(model: Any) -> Any:
+        for op in model.get_ops():
+            if op.get_friendly_name() == consumer:
+                return op.input(input_index).get_source_output()
+        raise ValueError(f"{source}: no node named {consumer!r} to split the graph at")
+
+    head_link = link_output(head_model)
+    needed = {p.get_friendly_name() for p in _parameters_upstream(head_link)}
+    head = ov.Model([head_link], [p for p in head_model.get_parameters() if p.get_friendly_name() in needed],
+                    "head")
+    tail_link = link_output(tail_model)
+    link_name = f"{consumer}:{input_index}"
+    link_param = ov.opset13.parameter(tail_link.get_partial_shape(), tail_link.get_element_type(), name=link_name)
+    link_param.output(0).get_tensor().set_names({link_name})
+    for target in list(tail_link.get_target_inputs()):
+        target.replace_source_output(link_param.output(0))
+    tail_params = [p for p in tail_model.get_parameters() if p.get_friendly_name() not in needed]
+    try:
+        tail = ov.Model(tail_model.outputs, tail_params + [link_param], "tail")
+    except RuntimeError as exc:  # a head input still used after the split point
+        raise ValueError(f"{source}: splitting at {consumer!r} leaves inputs {sorted(needed)} needed by the "
+                         f"rest of the graph ({exc})") from exc
+    inputs = [PortName(port.get_any_name()) for port in original.inputs]
+    outputs = [PortName(port.get_any_name()) for port in original.outputs]
+    return OpenVinoSplitGraph(_compile(ov, core, head, f"{source} (head)", threads, head_hint),
+                              _compile(ov, core, tail, f"{source} (tail)", threads, tail_hint),
+                              link_name, inputs, outputs, source)
+
+
+def _parameters_upstream(output: Any) -> list[Any]:
+    """The Parameter nodes that ``output`` depends on."""
+    seen: set[str] = set()  # get_name(): OpenVINO's unique node name (Python wrappers are transient)
+    found = []
+    stack = [output.get_node()]
+    while stack:
+        node = stack.pop()
+        if node.get_name() in seen:
+            continue
+        seen.add(node.get_name())
+        if node.get_type_name() == "Parameter":
+            found.append(node)
+        stack.extend(inp.get_source_output().get_node() for inp in node.inputs())
+    return found

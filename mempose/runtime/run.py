@@ -3,7 +3,7 @@
     mempose-run --images DIR --model MODEL_DIR [--out OUT] [--update-memory] [--save-memory PATH]
                 [--vis] [--intrinsics fx,fy,cx,cy | --camera FILE] [--threads N] [--strict]
                 [--segmentation SEG_DIR] [--layout auto|nocs|simple] [--overwrite]
-                [--backend onnxruntime|openvino] [--precision fp32|int8]
+                [--backend onnxruntime|openvino] [--precision fp32|int8|bf16]
 
 Outputs in OUT: ``poses.jsonl`` (one line per frame, appended and flushed as each frame finishes),
 ``results/results_<k>.pkl`` in the NOCS evaluation format, ``vis/`` with ``--vis``, ``summary.json``.
@@ -280,9 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
                         help="graph runtime (openvino needs the mempose[openvino] extra)")
-    # bf16 is left out: it fails the pose tolerance (PoseSession's docstring); benchmarks/fps.py measures it.
-    parser.add_argument("--precision", choices=[p for p in PRECISIONS if p != "bf16"], default="fp32",
-                        help="int8: the model's int8 graphs (mempose-export --int8) where it has them")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                        help="int8: the model's int8 graphs (mempose-export --int8) where it has them; "
+                             "bf16: the image backbone in bfloat16 (--backend openvino, a CPU with AMX or "
+                             "AVX512-BF16)")
     parser.add_argument("--strict", action="store_true", help="stop at the first failed frame")
     parser.add_argument("--segmentation", default=None, help="folder of results_*.pkl test-time masks")
     parser.add_argument("--layout", choices=("auto", "nocs", "simple"), default="auto")
@@ -304,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = Path(args.out)
         if (out_dir / "poses.jsonl").exists() and not args.overwrite:
             raise UsageError(f"{out_dir / 'poses.jsonl'} exists; pass --overwrite or choose another --out")
+        if args.precision == "bf16" and args.backend != "openvino":
+            raise UsageError("--precision bf16 needs --backend openvino (onnxruntime's CPU provider has no bf16 "
+                             "kernels)")
         session = PoseSession(args.model, memory_mode="update" if args.update_memory else "frozen",
                               threads=args.threads, seed=args.seed, backend=args.backend,
                               precision=args.precision)

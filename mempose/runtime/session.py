@@ -23,14 +23,16 @@ import onnxruntime as ort
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
-from mempose.runtime.openvino_backend import OpenVinoGraph, open_openvino_graph
+from mempose.runtime.openvino_backend import (OpenVinoGraph, OpenVinoSplitGraph, open_openvino_graph,
+                                               open_openvino_split_graph)
 from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "int8", "bf16")
-# bf16 is compiled by OpenVINO for the encoder only (over 95 % of the time); memory read and pose head
-# stay f32, so the regressed pose itself is computed in full precision.
-BF16_GRAPHS = ("encoder",)
+# bf16 (OpenVINO): only the encoder's image backbone, up to the feature grid that the pixel sampler
+# reads (the second input of its MatMul); the geometry after it and the other graphs stay f32.
+# The node name comes from the module path (image_branch.sampler) in the exported graph.
+BF16_SPLIT = ("/image_branch/sampler/MatMul", 1)
 
 
 
@@ -60,14 +62,12 @@ class PoseSession:
         backend: ``onnxruntime`` (default) or ``openvino`` (the optional ``mempose[openvino]`` extra;
             ``threads`` is then each graph's OpenVINO inference thread count).
         precision: ``fp32`` (default); ``int8``: the manifest's ``int8`` graph for each graph that
-            has one (``mempose-export --int8``), the fp32 graph for the others; ``bf16`` (measured,
-            not for use): the fp32 graphs with OpenVINO compiling the encoder in bfloat16
-            (``backend="openvino"`` only; AMX / AVX512-BF16, elsewhere f32 with a warning). It runs the
-            vits14 encoder 2.4x faster than onnxruntime fp32 on a 2-core Sapphire Rapids, but OpenVINO
-            then computes everything in the graph in bf16, point coordinates and neighbour distances
-            included, and the shipped trained tiny model's poses move about 15 deg (rotation, median)
-            and metres (translation) from fp32 (:mod:`mempose.runtime.openvino_backend`). So it
-            warns, and ``mempose-run`` does not offer it.
+            has one (``mempose-export --int8``), the fp32 graph for the others; ``bf16``
+            (``backend="openvino"`` only): the fp32 graphs, with the encoder split at the image
+            backbone's feature grid and the backbone compiled in bfloat16 (AMX / AVX512-BF16;
+            elsewhere f32 with a warning), everything after it f32. All of the encoder in bf16 would
+            put point coordinates and neighbour distances into an 8-bit mantissa and move the trained
+            tiny model's rotations about 15 deg; the backbone alone stays within 0.03 deg / 0.01 cm.
     """
 
     def __init__(
@@ -89,22 +89,20 @@ class PoseSession:
         if precision == "bf16" and backend != "openvino":
             raise ValueError("precision 'bf16' needs backend 'openvino' (onnxruntime's CPU provider has no "
                              "bf16 kernels)")
-        if precision == "bf16":
-            warnings.warn("precision 'bf16' fails the pose tolerance (1 deg / 0.5 cm of fp32); use it to "
-                          "measure speed only", stacklevel=2)
         self.backend = backend
         self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
         self.model_dir = Path(model_dir)
         self.precision = precision
         self.graph_files = self._graph_files(precision)
         self.memory_mode = memory_mode
-        self.sessions: dict[str, ort.InferenceSession | OpenVinoGraph] = {}
+        self.sessions: dict[str, ort.InferenceSession | OpenVinoGraph | OpenVinoSplitGraph] = {}
         for name in GRAPH_NAMES:
             path = self.manifest.path(self.graph_files[name])
             try:
-                if backend == "openvino":
-                    hint = "bf16" if precision == "bf16" and name in BF16_GRAPHS else "f32"
-                    self.sessions[name] = open_openvino_graph(path, threads, hint)
+                if backend == "openvino" and precision == "bf16" and name == "encoder":
+                    self.sessions[name] = open_openvino_split_graph(path, threads, *BF16_SPLIT)
+                elif backend == "openvino":
+                    self.sessions[name] = open_openvino_graph(path, threads)
                 else:
                     self.sessions[name] = open_session(path, threads)
             except ImportError:
