@@ -38,7 +38,8 @@ Prints a markdown table and writes JSON. What every number includes:
   ``encoder_fraction_of_ceiling`` is their ratio.
 * ``first_pose_s``: a fresh ``python`` process: interpreter start, ``import`` of the runtime,
   manifest and hash check, session creation, one preprocessed object and its pose, timed from
-  spawn until the child reports the pose.
+  spawn until the child reports the pose (onnxruntime fp32, the default);
+  ``first_pose_s_openvino_bf16`` the same with ``--openvino``'s bf16 sessions.
 """
 from __future__ import annotations
 
@@ -102,14 +103,14 @@ def gemm_ceilings(threads: int, size: int = 2048, repeats: int = 5) -> dict[str,
     return out
 
 
-def first_pose_seconds(model_dir: Path, threads: int | None, sample: dict[str, np.ndarray]) -> float:
+def first_pose_seconds(model_dir: Path, threads: int | None, sample: dict[str, np.ndarray], **session_kwargs) -> float:
     """Spawn -> first pose of a fresh process (imports, manifest + hashes, sessions, one predict)."""
     arrays = Path(tempfile.mkdtemp(prefix="mempose_first_")) / "object.npz"
     np.savez(arrays, **sample)
     code = (
         "import numpy as np, sys\n"
         "from mempose.runtime.session import PoseSession\n"
-        f"s = PoseSession({str(model_dir)!r}, threads={threads!r})\n"
+        f"s = PoseSession({str(model_dir)!r}, threads={threads!r}, **{session_kwargs!r})\n"
         f"d = np.load({str(arrays)!r})\n"
         "s.predict(d['rgb'], d['points'], d['choose_idx'], d['category'])\n"
         "print('pose', flush=True)\n"
@@ -294,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         "gemm_gflops_by_library": ceilings,
         "gemm_gflops_ceiling": max(ceilings.values()),
         "first_pose_s": first_pose_seconds(report.out_dir, args.threads, sample),
+        "first_pose_s_openvino_bf16": (first_pose_seconds(report.out_dir, args.threads, sample, backend="openvino",
+                                                          precision="bf16") if "openvino_bf16" in sessions else None),
     }
     result["encoder_fraction_of_ceiling"] = result["encoder_gflops_achieved"] / result["gemm_gflops_ceiling"]
     result["encoder_gflops_effective"] = {name: flops.gflop * k / (float(np.median([st["encoder"] for st in sl])) / 1e3)
@@ -333,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{lib} {v:.0f}" for lib, v in ceilings.items()) + ")")
     effective = ", ".join(f"{CONTENDERS[n]} {v:.0f}" for n, v in result["encoder_gflops_effective"].items())
     print(f"encoder, effective GFLOP/s (fp32 FLOP count / encoder time): {effective}")
-    print(f"process start to first pose: {result['first_pose_s']:.2f} s")
+    print(f"process start to first pose: {result['first_pose_s']:.2f} s (onnxruntime fp32)"
+          + (f", {result['first_pose_s_openvino_bf16']:.2f} s (OpenVINO bf16 backbone)"
+             if result["first_pose_s_openvino_bf16"] else ""))
     if result["accuracy_vs_fp32"]:
         print("\n| poses vs onnxruntime fp32 | objects | rotation deg median / max | translation cm median / max "
               "| within 1 deg and 0.5 cm |")

@@ -76,6 +76,15 @@ def tiny_export(tmp_path_factory):
     return model, report
 
 
+def assert_image_features_named(manifest: dict, encoder) -> None:
+    """The named tensor is produced and read inside the image branch (the read is the pixel sampling)."""
+    name = manifest["encoder_image_features"]
+    producer = next(n for n in encoder.graph.node if name in n.output)
+    assert producer.name.startswith("/image_branch/")
+    readers = [n for n in encoder.graph.node if name in n.input]
+    assert readers and all(n.name.startswith("/image_branch/") for n in readers)
+
+
 def test_export_writes_valid_graphs_and_manifest(tiny_export):
     model, report = tiny_export
     out = report.out_dir
@@ -95,6 +104,8 @@ def test_export_writes_valid_graphs_and_manifest(tiny_export):
             assert value.type.tensor_type.shape.dim[0].dim_param == "batch"
     encoder = onnx.load(str(out / "encoder.onnx"))
     assert "Loop" not in {n.op_type for n in encoder.graph.node}  # FPS indices are inputs
+    # the image backbone's output, where a bf16 backend switches back to f32
+    assert_image_features_named(manifest.data, encoder)
     bank = MemoryBank.load(out / "memory_bank.npz")
     assert np.array_equal(bank.state()["bank"], model.memory.bank.numpy())
     for name, info in manifest.data["files"].items():
@@ -130,6 +141,7 @@ def test_vits14_pipeline_matches_torch(tmp_path):
     model.save_checkpoint(tmp_path / "ckpt.pt")
     report = export_model(tmp_path / "ckpt.pt", verify=True, verify_frames=1, log=lambda _: None)
     assert report.verified
+    assert_image_features_named(load_manifest(report.out_dir).data, onnx.load(str(report.out_dir / "encoder.onnx")))
     for mode in ("frozen", "update"):
         worst = run_sequence(model, report.out_dir, mode, frames=20, batch=1, seed=5)
         assert max(worst[k] for k in POSE_KEYS) <= 1e-4, (mode, worst)

@@ -142,7 +142,9 @@ def test_split_graph_runs_like_the_whole_graph_and_refuses_a_missing_node(tiny_d
     model, model_dir = tiny_dir
     path = model_dir / "encoder.onnx"
     whole = open_openvino_graph(path, 2)
-    split = open_openvino_split_graph(path, 2, "/image_branch/sampler/MatMul", 1, head_hint="f32", tail_hint="f32")
+    tensor = json.loads((model_dir / "manifest.json").read_text())["encoder_image_features"]
+    assert tensor.startswith("/image_branch/")
+    split = open_openvino_split_graph(path, 2, tensor, head_hint="f32", tail_hint="f32")
     assert [p.name for p in split.get_inputs()] == [p.name for p in whole.get_inputs()]
     assert [p.name for p in split.get_outputs()] == [p.name for p in whole.get_outputs()]
     assert [p.name for p in split.head.get_inputs()] == ["rgb"]
@@ -152,8 +154,8 @@ def test_split_graph_runs_like_the_whole_graph_and_refuses_a_missing_node(tiny_d
         feeds[f"fps_idx{level}"] = idx
     for got, want in zip(split.run(None, feeds), whole.run(None, feeds)):
         np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="no node named 'nope'"):
-        open_openvino_split_graph(path, 2, "nope", 0)
+    with pytest.raises(ValueError, match="no tensor named 'nope'"):
+        open_openvino_split_graph(path, 2, "nope")
 
 
 def test_bf16_backbone_of_the_trained_model_keeps_poses_within_the_tolerances(tmp_path):

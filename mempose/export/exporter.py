@@ -173,7 +173,36 @@ def export_bank(model: MemPose, path: Path) -> MemoryBank:
     return bank
 
 
-def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int) -> dict:
+def image_feature_tensor(encoder_path: Path, image_input: str = "rgb") -> str | None:
+    """Name of the one tensor through which the image-only part of ``encoder.onnx`` feeds the rest.
+
+    "Image-only" nodes compute data from ``image_input`` (and constants) alone: the backbone, up to
+    the feature map or patch tokens that the pixel sampling reads together with ``choose_idx``.
+    Shape computations do not count as data. A backend may run that part in another precision than
+    the geometry after it (OpenVINO bf16: :func:`mempose.runtime.openvino_backend.open_openvino_split_graph`).
+    None when there is not exactly one such tensor.
+    """
+    graph = onnx.load(str(encoder_path), load_external_data=False).graph
+    graph_inputs = {value.name for value in graph.input}
+    depends: dict[str, frozenset[str]] = {name: frozenset([name]) for name in graph_inputs}  # tensor -> inputs
+    image_data: set[str] = {image_input}  # tensors carrying image data (not just its shape)
+    consumers: dict[str, list] = {}
+    for node in graph.node:  # ONNX nodes are topologically sorted
+        deps = frozenset().union(*(depends.get(name, frozenset()) for name in node.input if name))
+        carries = node.op_type != "Shape" and any(name in image_data for name in node.input)
+        for out in node.output:
+            depends[out] = deps
+            if carries:
+                image_data.add(out)
+        for name in node.input:
+            consumers.setdefault(name, []).append(deps)
+    crossing = {name for name in image_data - {image_input} if depends[name] == {image_input}
+                and any(deps != {image_input} for deps in consumers.get(name, []))}
+    return crossing.pop() if len(crossing) == 1 else None
+
+
+def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int,
+                  image_features: str | None = None) -> dict:
     cfg = model.config
     specs = graph_specs(model)
     mem = model.memory
@@ -204,6 +233,8 @@ def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset
                    "outputs": [t.to_dict() for t in specs[name][1]]}
             for name in ("encoder", "memory_read", "pose_head")
         },
+        # the tensor where the encoder's image backbone ends (null: not found), for split precision
+        "encoder_image_features": image_features,
         "memory": {
             "file": BANK_NAME if mem is not None else None,
             "enabled": mem is not None,
@@ -301,7 +332,8 @@ def export_model(
         files = export_graphs(model, staging, opset)
         if model.memory is not None:
             export_bank(model, staging / BANK_NAME)
-        data = manifest_data(model, files, checkpoint, opset)
+        data = manifest_data(model, files, checkpoint, opset,
+                             image_features=image_feature_tensor(staging / files["encoder"]))
         write_manifest(staging, data)
         diffs: dict[str, float] = {}
         verified = None

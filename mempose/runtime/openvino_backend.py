@@ -191,17 +191,16 @@ class OpenVinoSplitGraph:
         return self.tail.run(output_names, tail_feeds)
 
 
-def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, consumer: str, input_index: int,
+def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, tensor: str,
                               head_hint: str = "bf16", tail_hint: str = "f32") -> OpenVinoSplitGraph:
-    """Compile ``path`` split at input ``input_index`` of the node named ``consumer``.
+    """Compile ``path`` split at the tensor named ``tensor`` (its name in the ONNX file).
 
-    The tensor feeding that input becomes the head model's only output and a new input of the tail
-    model (named ``<consumer>:<input_index>``); the head keeps the graph inputs it needs, which must
-    not be needed by the tail. Each part is compiled like :func:`open_openvino_graph` with its own
-    precision hint.
+    That tensor becomes the head model's only output and a new input of the tail model (same
+    name); the head keeps the graph inputs it needs, which must not be needed by the tail. Each
+    part is compiled like :func:`open_openvino_graph` with its own precision hint.
 
     Raises:
-        ValueError: no node named ``consumer``, or the split does not separate the graph inputs.
+        ValueError: no tensor of that name, or the split does not separate the graph inputs.
     """
     _check_hint(head_hint)
     _check_hint(tail_hint)
@@ -213,16 +212,17 @@ def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, cons
 
     def link_output(model: Any) -> Any:
         for op in model.get_ops():
-            if op.get_friendly_name() == consumer:
-                return op.input(input_index).get_source_output()
-        raise ValueError(f"{source}: no node named {consumer!r} to split the graph at")
+            for port in op.outputs():
+                if tensor in port.get_names():
+                    return port
+        raise ValueError(f"{source}: no tensor named {tensor!r} to split the graph at")
 
     head_link = link_output(head_model)
     needed = {p.get_friendly_name() for p in _parameters_upstream(head_link)}
     head = ov.Model([head_link], [p for p in head_model.get_parameters() if p.get_friendly_name() in needed],
                     "head")
     tail_link = link_output(tail_model)
-    link_name = f"{consumer}:{input_index}"
+    link_name = tensor
     link_param = ov.opset13.parameter(tail_link.get_partial_shape(), tail_link.get_element_type(), name=link_name)
     link_param.output(0).get_tensor().set_names({link_name})
     for target in list(tail_link.get_target_inputs()):
@@ -231,7 +231,7 @@ def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, cons
     try:
         tail = ov.Model(tail_model.outputs, tail_params + [link_param], "tail")
     except RuntimeError as exc:  # a head input still used after the split point
-        raise ValueError(f"{source}: splitting at {consumer!r} leaves inputs {sorted(needed)} needed by the "
+        raise ValueError(f"{source}: splitting at {tensor!r} leaves inputs {sorted(needed)} needed by the "
                          f"rest of the graph ({exc})") from exc
     inputs = [PortName(port.get_any_name()) for port in original.inputs]
     outputs = [PortName(port.get_any_name()) for port in original.outputs]

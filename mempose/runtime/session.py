@@ -29,10 +29,6 @@ from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "int8", "bf16")
-# bf16 (OpenVINO): only the encoder's image backbone, up to the feature grid that the pixel sampler
-# reads (the second input of its MatMul); the geometry after it and the other graphs stay f32.
-# The node name comes from the module path (image_branch.sampler) in the exported graph.
-BF16_SPLIT = ("/image_branch/sampler/MatMul", 1)
 
 
 
@@ -96,11 +92,13 @@ class PoseSession:
         self.graph_files = self._graph_files(precision)
         self.memory_mode = memory_mode
         self.sessions: dict[str, ort.InferenceSession | OpenVinoGraph | OpenVinoSplitGraph] = {}
+        split_tensor = self._image_features() if precision == "bf16" else None
         for name in GRAPH_NAMES:
             path = self.manifest.path(self.graph_files[name])
             try:
                 if backend == "openvino" and precision == "bf16" and name == "encoder":
-                    self.sessions[name] = open_openvino_split_graph(path, threads, *BF16_SPLIT)
+                    # bf16 up to the image backbone's output tensor (the manifest names it), f32 after
+                    self.sessions[name] = open_openvino_split_graph(path, threads, split_tensor)
                 elif backend == "openvino":
                     self.sessions[name] = open_openvino_graph(path, threads)
                 else:
@@ -127,6 +125,13 @@ class PoseSession:
         self.image_size = int(prep["image_size"])
         self.fps_npoints = tuple(int(n) for n in prep["fps_npoints"])
         self.categories = self.manifest.categories
+
+    def _image_features(self) -> str:
+        name = self.manifest.data.get("encoder_image_features")
+        if not name:
+            raise ManifestError(f"{self.model_dir}: the manifest does not name the encoder's image-feature tensor "
+                                f"(needed for precision 'bf16'); re-export the model with this mempose")
+        return name
 
     def _graph_files(self, precision: str) -> dict[str, str]:
         """File of each graph for ``precision``; int8 falls back to fp32 for graphs left unquantized."""
