@@ -78,7 +78,26 @@ def _import_openvino() -> Any:
     return openvino
 
 
-class OpenVinoGraph:
+class _SessionLike:
+    """The part of ``onnxruntime.InferenceSession`` that PoseSession uses: ports and the feed check."""
+
+    path: str
+    _inputs: list[PortName]
+    _outputs: list[PortName]
+
+    def get_inputs(self) -> list[PortName]:
+        return list(self._inputs)
+
+    def get_outputs(self) -> list[PortName]:
+        return list(self._outputs)
+
+    def _check_feeds(self, feeds: dict[str, np.ndarray]) -> None:
+        wanted = [port.name for port in self._inputs]
+        if sorted(feeds) != sorted(wanted):
+            raise ValueError(f"{self.path}: feeds {sorted(feeds)} do not match the graph inputs {wanted}")
+
+
+class OpenVinoGraph(_SessionLike):
     """A compiled OpenVINO CPU graph answering like an onnxruntime ``InferenceSession``.
 
     One infer request is reused across calls (graphs run one after another, never concurrently
@@ -95,17 +114,9 @@ class OpenVinoGraph:
         self._output_index = {port.name: i for i, port in enumerate(self._outputs)}
         self._request = compiled.create_infer_request()
 
-    def get_inputs(self) -> list[PortName]:
-        return list(self._inputs)
-
-    def get_outputs(self) -> list[PortName]:
-        return list(self._outputs)
-
     def run(self, output_names: list[str] | None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Outputs named in ``output_names`` (all, in graph order, for None) for the input ``feeds``."""
-        wanted = [port.name for port in self._inputs]
-        if sorted(feeds) != sorted(wanted):
-            raise ValueError(f"{self.path}: feeds {sorted(feeds)} do not match the graph inputs {wanted}")
+        self._check_feeds(feeds)
         names = [port.name for port in self._outputs] if output_names is None else list(output_names)
         unknown = [n for n in names if n not in self._output_index]
         if unknown:
@@ -157,7 +168,7 @@ def _compile(ov: Any, core: Any, model: Any, source: str, threads: int | None, p
     return OpenVinoGraph(compiled, source, effective)
 
 
-class OpenVinoSplitGraph:
+class OpenVinoSplitGraph(_SessionLike):
     """One ONNX graph compiled as two OpenVINO models in different precisions, run back to back.
 
     The ``head`` model computes one intermediate tensor from some of the graph inputs (e.g. the
@@ -174,17 +185,9 @@ class OpenVinoSplitGraph:
         self._tail_inputs = [p.name for p in tail.get_inputs() if p.name != link]
         self.inference_precision = f"{head.inference_precision}+{tail.inference_precision}"
 
-    def get_inputs(self) -> list[PortName]:
-        return list(self._inputs)
-
-    def get_outputs(self) -> list[PortName]:
-        return list(self._outputs)
-
     def run(self, output_names: list[str] | None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """As :meth:`OpenVinoGraph.run`."""
-        wanted = [port.name for port in self._inputs]
-        if sorted(feeds) != sorted(wanted):
-            raise ValueError(f"{self.path}: feeds {sorted(feeds)} do not match the graph inputs {wanted}")
+        self._check_feeds(feeds)
         (linked,) = self.head.run(None, {name: feeds[name] for name in self._head_inputs})
         tail_feeds = {name: feeds[name] for name in self._tail_inputs}
         tail_feeds[self.link] = np.ascontiguousarray(linked)
