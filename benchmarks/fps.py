@@ -58,7 +58,7 @@ import torch
 from mempose.data.preprocess import instance_inputs, prepare_depth
 from mempose.export.exporter import export_model
 from mempose.export.flops import count_graph_flops
-from mempose.export.quantize import compare_sessions
+from mempose.export.quantize import compare_sessions, rendered_test_batches
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
@@ -302,10 +302,12 @@ def main(argv: list[str] | None = None) -> int:
     result["encoder_gflops_effective"] = {name: flops.gflop * k / (float(np.median([st["encoder"] for st in sl])) / 1e3)
                                           for name, sl in stages.items() if sl}
     result["accuracy_vs_fp32"] = {}
-    if args.accuracy_objects > 0:
+    if args.accuracy_objects > 0 and len(sessions) > 1:
+        rendered = list(rendered_test_batches(args.accuracy_objects, fp32.num_points, fp32.image_size,
+                                              fp32.categories))  # once for every contender
         for name, session in sessions.items():
             if name != "onnx_fp32":
-                record = compare_sessions(fp32, session, objects=args.accuracy_objects)
+                record = compare_sessions(fp32, session, objects=args.accuracy_objects, batches=rendered)
                 record.pop("per_object")
                 result["accuracy_vs_fp32"][name] = record
     for name in CONTENDERS:

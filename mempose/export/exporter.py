@@ -183,7 +183,8 @@ def image_feature_tensor(encoder_path: Path, image_input: str = "rgb") -> str | 
     None when there is not exactly one such tensor.
     """
     graph = onnx.load(str(encoder_path), load_external_data=False).graph
-    graph_inputs = {value.name for value in graph.input}
+    # (initializers listed as inputs, as older exporters do, are weights: constants here)
+    graph_inputs = {value.name for value in graph.input} - {init.name for init in graph.initializer}
     depends: dict[str, frozenset[str]] = {name: frozenset([name]) for name in graph_inputs}  # tensor -> inputs
     image_data: set[str] = {image_input}  # tensors carrying image data (not just its shape)
     consumers: dict[str, list] = {}

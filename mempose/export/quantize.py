@@ -265,17 +265,22 @@ def _stats(values: np.ndarray) -> dict[str, float]:
 def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST_OBJECTS,
                      rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
                      translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
-                     min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED) -> dict[str, Any]:
+                     min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED,
+                     batches: list[dict[str, np.ndarray]] | None = None) -> dict[str, Any]:
     """Pose differences between two :class:`PoseSession` of one model on rendered test objects.
 
     ``reference`` is the fp32 session, ``candidate`` the one under test (int8 graphs, OpenVINO
-    bf16, ...); both must run frozen memory, so that both see the same bank. Returns the accuracy
-    record: per-object differences, their median / p95 / max, the fraction within both tolerances
-    and ``passed`` (that fraction >= ``min_fraction``).
+    bf16, ...); both must run frozen memory, so that both see the same bank. ``batches``: the
+    :func:`rendered_test_batches` of (``objects``, ``seed``) when already rendered (several
+    candidates), else rendered here. Returns the accuracy record: per-object differences, their
+    median / p95 / max, the fraction within both tolerances and ``passed`` (that fraction >=
+    ``min_fraction``).
     """
+    if batches is None:
+        batches = list(rendered_test_batches(objects, reference.num_points, reference.image_size,
+                                             reference.categories, seed))
     rotation, translation, size, category = [], [], [], []
-    for batch in rendered_test_batches(objects, reference.num_points, reference.image_size,
-                                       reference.categories, seed):
+    for batch in batches:
         args = (batch["rgb"], batch["points"], batch["choose_idx"], batch["category"])
         ref, got = reference.predict(*args), candidate.predict(*args)
         rotation.append(rotation_angle_deg(ref.rotation, got.rotation))
