@@ -10,7 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mempose.model.pixel_sampling import GridPixelSampler, bilinear_tap_table, sample_grid_at_pixels
+from mempose.model.pixel_sampling import (GridPixelSampler, bilinear_axis_weights, bilinear_tap_table,
+                                          sample_grid_at_pixels)
 from mempose.runtime.ort_env import open_session
 
 IMAGE = 224
@@ -83,6 +84,19 @@ def test_tap_table_matches_naive_loops(grid_hw, image_hw):
     np.testing.assert_allclose(weight.numpy(), ref_weight, atol=1e-12, rtol=0)
     np.testing.assert_allclose(weight.sum(1).numpy(), 1.0, atol=1e-12)
     assert weight.min() >= 0 and idx.min() >= 0 and idx.max() < grid_hw[0] * grid_hw[1]
+
+
+@pytest.mark.parametrize("grid_hw, image_hw, stride", [((16, 16), (IMAGE, IMAGE), None), ((5, 7), (20, 31), None),
+                                                      ((28, 28), (IMAGE, IMAGE), 8)])
+def test_separable_axis_weights_equal_the_tap_table(grid_hw, image_hw, stride):
+    # The sampler uses row_weight[r] x col_weight[c]; the tap table (checked against loops above)
+    # lists the same weights as four (cell, weight) pairs per pixel.
+    rows = bilinear_axis_weights(grid_hw[0], image_hw[0], stride)
+    cols = bilinear_axis_weights(grid_hw[1], image_hw[1], stride)
+    dense = torch.einsum("ry,cx->rcyx", rows, cols).reshape(image_hw[0] * image_hw[1], -1)
+    idx, weight = bilinear_tap_table(grid_hw, image_hw, stride)
+    from_taps = torch.zeros_like(dense).scatter_add_(1, idx, weight)
+    torch.testing.assert_close(dense, from_taps, atol=1e-12, rtol=0)
 
 
 def test_dino_source_coordinate_is_r_plus_half_over_14():
