@@ -130,7 +130,7 @@ def test_bf16_needs_the_openvino_backend(tiny_dir, tmp_path, capsys):
     with pytest.raises(ValueError, match="bf16.*needs backend 'openvino'"):
         PoseSession(tiny_dir[1], precision="bf16")
     assert _run_on_one_frame(tiny_dir[1], tmp_path, "--precision", "bf16") == 2
-    assert "--precision bf16 needs --backend openvino" in capsys.readouterr().err
+    assert "precision 'bf16' needs backend 'openvino'" in capsys.readouterr().err
     assert not (tmp_path / "out" / "poses.jsonl").exists()
 
 

@@ -39,7 +39,7 @@ from mempose.data.frames import (
 )
 from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs, prepare_depth
 from mempose.runtime.manifest import ManifestError
-from mempose.runtime.session import BACKENDS, PRECISIONS, PoseSession
+from mempose.runtime.session import BACKENDS, PRECISIONS, PoseSession, check_precision_backend
 
 STAGES = ("preprocess", "fps", "encoder", "memory_update", "memory_read", "pose_head", "postprocess")
 
@@ -305,9 +305,10 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = Path(args.out)
         if (out_dir / "poses.jsonl").exists() and not args.overwrite:
             raise UsageError(f"{out_dir / 'poses.jsonl'} exists; pass --overwrite or choose another --out")
-        if args.precision == "bf16" and args.backend != "openvino":
-            raise UsageError("--precision bf16 needs --backend openvino (onnxruntime's CPU provider has no bf16 "
-                             "kernels)")
+        try:  # before the manifest's hash check: a usage error needs no file read
+            check_precision_backend(args.precision, args.backend)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
         session = PoseSession(args.model, memory_mode="update" if args.update_memory else "frozen",
                               threads=args.threads, seed=args.seed, backend=args.backend,
                               precision=args.precision)

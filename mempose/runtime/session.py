@@ -32,6 +32,13 @@ PRECISIONS = ("fp32", "int8", "bf16")
 
 
 
+def check_precision_backend(precision: str, backend: str) -> None:
+    """Raise ValueError for a precision the backend cannot run (bf16: OpenVINO only)."""
+    if precision == "bf16" and backend != "openvino":
+        raise ValueError("precision 'bf16' needs backend 'openvino' (onnxruntime's CPU provider has no "
+                         "bf16 kernels)")
+
+
 @dataclass
 class PoseBatch:
     """Poses of a batch of B objects, camera frame, metres (column-vector rotation)."""
@@ -82,9 +89,7 @@ class PoseSession:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if precision == "bf16" and backend != "openvino":
-            raise ValueError("precision 'bf16' needs backend 'openvino' (onnxruntime's CPU provider has no "
-                             "bf16 kernels)")
+        check_precision_backend(precision, backend)
         self.backend = backend
         self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
         self.model_dir = Path(model_dir)
