@@ -92,6 +92,8 @@ TEST_VIEWS_PER_SCENE = 2
 ROTATION_TOLERANCE_DEG = 1.0
 TRANSLATION_TOLERANCE_CM = 0.5
 MIN_PASS_FRACTION = 0.95
+# How the export's own steps open the directory they are still writing (load_manifest / PoseSession)
+EXPORT_CHECK = {"allow_staging": True, "allow_unverified": True}
 
 
 class QuantizeError(RuntimeError):
@@ -312,11 +314,15 @@ def compare_precisions(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
                        translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
                        min_fraction: float = MIN_PASS_FRACTION, seed: int = TEST_SET_SEED,
                        threads: int | None = None) -> dict[str, Any]:
-    """:func:`compare_sessions` of the fp32 and the int8 sessions of ``model_dir`` (listing int8 graphs)."""
+    """:func:`compare_sessions` of the fp32 and the int8 sessions of ``model_dir`` (listing int8 graphs).
+
+    Part of the export (``model_dir`` may still be staging, its fp32 graphs exported ``--no-verify``):
+    the int8 graphs are compared with the fp32 ones, whatever the fp32 check against torch said.
+    """
     from mempose.runtime.session import PoseSession
 
-    return compare_sessions(PoseSession(model_dir, precision="fp32", threads=threads),
-                            PoseSession(model_dir, precision="int8", threads=threads),
+    return compare_sessions(PoseSession(model_dir, precision="fp32", threads=threads, **EXPORT_CHECK),
+                            PoseSession(model_dir, precision="int8", threads=threads, **EXPORT_CHECK),
                             objects, rotation_tol_deg, translation_tol_cm, min_fraction, seed)
 
 
@@ -347,7 +353,7 @@ def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
     manifest is restored (the report says ``kept=False``); nothing is raised, the caller decides.
     """
     model_dir = Path(model_dir)
-    manifest = load_manifest(model_dir)
+    manifest = load_manifest(model_dir, **EXPORT_CHECK)
     earlier = set((manifest.int8 or {}).get("graphs", {}).values())  # re-quantizing replaces them
     original = {key: value for key, value in manifest.data.items() if key != "int8"}
     original["files"] = [name for name in manifest.data["files"] if name not in earlier]

@@ -3,7 +3,8 @@
 :func:`open_openvino_graph` compiles a graph for OpenVINO's CPU plugin and returns an
 :class:`OpenVinoGraph`, which offers the part of ``onnxruntime.InferenceSession`` that
 :class:`~mempose.runtime.session.PoseSession` calls: ``get_inputs()`` / ``get_outputs()`` (objects with
-``.name``, in the graph's order) and ``run(output_names | None, feeds) -> list[np.ndarray]``. OpenVINO
+``.name``, ``.type`` and ``.shape`` as onnxruntime's ``NodeArg`` has them, in the graph's order) and
+``run(output_names | None, feeds) -> list[np.ndarray]``. OpenVINO
 reads the ONNX file itself; the ``"batch"`` axis (dim 0) stays dynamic, so one compiled graph serves
 every batch size. ``openvino`` is imported only when a graph is opened: it is the ``mempose[openvino]``
 extra, not a core dependency.
@@ -61,13 +62,30 @@ __all__ = ["OpenVinoGraph", "OpenVinoSplitGraph", "PortName", "open_openvino_gra
 # Accepted ``precision_hint`` values -> OpenVINO element type names.
 PRECISION_HINTS = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
 INSTALL_HINT = "pip install openvino (or pip install 'mempose[openvino]')"
+# OpenVINO element type names -> onnxruntime's tensor type strings (NodeArg.type)
+ORT_TYPES_OF_OPENVINO = {"f32": "tensor(float)", "f16": "tensor(float16)", "bf16": "tensor(bfloat16)",
+                         "i64": "tensor(int64)", "i32": "tensor(int32)", "u8": "tensor(uint8)",
+                         "i8": "tensor(int8)", "boolean": "tensor(bool)"}
 
 
 @dataclass(frozen=True)
 class PortName:
-    """One input or output of a graph; ``name`` as in the ONNX file (like onnxruntime's NodeArg)."""
+    """One input or output of a graph, like onnxruntime's NodeArg: ``name`` as in the ONNX file,
+    ``type`` (``'tensor(float)'``) and ``shape`` (int per static axis, None per dynamic one; None
+    for a dynamic rank) where known."""
 
     name: str
+    type: str | None = None
+    shape: tuple[int | None, ...] | None = None
+
+    @classmethod
+    def of(cls, port: Any) -> "PortName":
+        """From an OpenVINO port (a compiled or read model's input or output)."""
+        element = port.get_element_type().get_type_name()
+        partial = port.get_partial_shape()
+        shape = None if partial.rank.is_dynamic else tuple(d.get_length() if d.is_static else None
+                                                           for d in partial)
+        return cls(port.get_any_name(), ORT_TYPES_OF_OPENVINO.get(element, f"openvino {element}"), shape)
 
 
 def _import_openvino() -> Any:
@@ -109,8 +127,8 @@ class OpenVinoGraph(_SessionLike):
         self.path = path
         self.compiled = compiled
         self.inference_precision = precision  # what OpenVINO actually compiled to, e.g. "f32"
-        self._inputs = [PortName(port.get_any_name()) for port in compiled.inputs]
-        self._outputs = [PortName(port.get_any_name()) for port in compiled.outputs]
+        self._inputs = [PortName.of(port) for port in compiled.inputs]
+        self._outputs = [PortName.of(port) for port in compiled.outputs]
         self._output_index = {port.name: i for i, port in enumerate(self._outputs)}
         self._request = compiled.create_infer_request()
 
@@ -236,8 +254,8 @@ def open_openvino_split_graph(path: str | os.PathLike, threads: int | None, tens
     except RuntimeError as exc:  # a head input still used after the split point
         raise ValueError(f"{source}: splitting at {tensor!r} leaves inputs {sorted(needed)} needed by the "
                          f"rest of the graph ({exc})") from exc
-    inputs = [PortName(port.get_any_name()) for port in original.inputs]
-    outputs = [PortName(port.get_any_name()) for port in original.outputs]
+    inputs = [PortName.of(port) for port in original.inputs]
+    outputs = [PortName.of(port) for port in original.outputs]
     return OpenVinoSplitGraph(_compile(ov, core, head, f"{source} (head)", threads, head_hint),
                               _compile(ov, core, tail, f"{source} (tail)", threads, tail_hint),
                               link_name, inputs, outputs, source)

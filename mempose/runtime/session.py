@@ -1,13 +1,21 @@
 """The three exported graphs plus the NumPy memory bank, run with onnxruntime (no torch).
 
-``PoseSession(model_dir)`` validates the directory against its manifest, opens one onnxruntime session
-per graph and loads ``memory_bank.npz``. ``predict`` runs one batch of objects (already preprocessed:
-crop, points, chosen pixels) exactly as ``MemPose.forward`` does in eval mode::
+``PoseSession(model_dir)`` validates the directory against its manifest (refusing an unverified or
+unfinished export unless asked, see :func:`mempose.runtime.manifest.load_manifest`), opens one
+onnxruntime session per graph, compares each graph's inputs and outputs (names, dtypes, ranks, static
+dims) with the manifest and loads ``memory_bank.npz``. ``predict`` runs one batch of objects (already
+preprocessed: crop, points, chosen pixels) exactly as ``MemPose.forward`` does in eval mode::
 
     FPS chain (NumPy) -> encoder.onnx -> memory: update (updating mode) then rows -> memory_read.onnx
     -> pose_head.onnx
 
 Objects whose category buffer is not yet full skip the read (F_aug = F_global), as in torch.
+
+The encoder runs in chunks of at most ``max_batch`` objects: its activations grow with the batch
+(a frame of 300 objects in one run peaked at 5.3-8.9 GB with the tiny model), while its outputs are
+small per object. Each object's encoder output does not depend on the others in its batch, so the
+concatenated chunks are the batch's outputs; the memory update, read and pose head then run on the
+whole batch in batch order, as before.
 """
 from __future__ import annotations
 
@@ -22,14 +30,15 @@ import onnxruntime as ort
 
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
-from mempose.runtime.manifest import GRAPH_NAMES, Manifest, ManifestError, load_manifest
+from mempose.runtime.manifest import (BATCH_AXIS, GRAPH_NAMES, ORT_TENSOR_TYPES, Manifest, ManifestError,
+                                      TensorSpec, load_manifest)
 from mempose.runtime.openvino_backend import (OpenVinoGraph, OpenVinoSplitGraph, open_openvino_graph,
                                                open_openvino_split_graph)
 from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "int8", "bf16")
-
+DEFAULT_MAX_BATCH = 16  # objects per encoder run; see max_batch in PoseSession
 
 
 def check_precision_backend(precision: str, backend: str) -> None:
@@ -58,8 +67,8 @@ class PoseSession:
         model_dir: directory written by ``mempose-export``.
         memory_mode: ``frozen`` (paper default: the bank never changes) or ``update`` (update before
             read, as in training).
-        threads: threads of the process-wide onnxruntime pool (None: one per physical core); fixed
-            by the first session of the process, see :mod:`mempose.runtime.ort_env`.
+        threads: threads of the process-wide onnxruntime pool (None: one per physical core; else
+            >= 1); fixed by the first session of the process, see :mod:`mempose.runtime.ort_env`.
         check_hashes: verify every file's sha256 against the manifest (on by default).
         seed: seed of the noise generator used by the memory update when no noise is passed.
         backend: ``onnxruntime`` (default) or ``openvino`` (the optional ``mempose[openvino]`` extra;
@@ -71,6 +80,16 @@ class PoseSession:
             elsewhere f32 with a warning), everything after it f32. All of the encoder in bf16 would
             put point coordinates and neighbour distances into an 8-bit mantissa and move the trained
             tiny model's rotations about 15 deg; the backbone alone stays within 0.03 deg / 0.01 cm.
+        allow_unverified: run a directory whose export was not verified against torch (``--no-verify``)
+            or failed that check; refused by default (``mempose-run --allow-unverified``).
+        allow_staging: accept a manifest with ``status: "staging"``: only for the exporter's own
+            checks of the directory it is still writing.
+        max_batch: most objects per encoder run (None: the whole batch in one run); results are
+            those of one run, memory stays bounded for frames with many objects.
+
+    Raises:
+        ValueError: an argument outside its range (before anything is read).
+        ManifestError: the model directory is invalid, unverified or unfinished (see above).
     """
 
     def __init__(
@@ -82,7 +101,14 @@ class PoseSession:
         seed: int | None = 0,
         backend: str = "onnxruntime",
         precision: str = "fp32",
+        allow_unverified: bool = False,
+        allow_staging: bool = False,
+        max_batch: int | None = DEFAULT_MAX_BATCH,
     ) -> None:
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be None or an integer >= 1, got {threads!r}")
+        if max_batch is not None and (isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1):
+            raise ValueError(f"max_batch must be None or an integer >= 1, got {max_batch!r}")
         if memory_mode not in ("frozen", "update"):
             raise ValueError(f"memory_mode must be 'frozen' or 'update', got {memory_mode!r}")
         if backend not in BACKENDS:
@@ -91,7 +117,9 @@ class PoseSession:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         check_precision_backend(precision, backend)
         self.backend = backend
-        self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes)
+        self.max_batch = max_batch
+        self.manifest: Manifest = load_manifest(model_dir, check_hashes=check_hashes, allow_unverified=allow_unverified,
+                                                allow_staging=allow_staging)
         self.model_dir = Path(model_dir)
         self.precision = precision
         self.graph_files = self._graph_files(precision)
@@ -153,17 +181,23 @@ class PoseSession:
         return files
 
     def _check_io(self, name: str) -> None:
+        """The graph's inputs and outputs against the manifest: names in order, then dtype and shape."""
         spec = self.manifest.graph(name)
         session = self.sessions[name]
+        path = self.manifest.path(self.graph_files[name])
         got_in = [i.name for i in session.get_inputs()]
         got_out = [o.name for o in session.get_outputs()]
         want_in = [t.name for t in spec.inputs]
         want_out = [t.name for t in spec.outputs]
         if got_in != want_in or got_out != want_out:
-            raise ManifestError(
-                f"{self.manifest.path(self.graph_files[name])}: graph inputs/outputs {got_in} -> {got_out} do not match "
-                f"the manifest's {want_in} -> {want_out}"
-            )
+            raise ManifestError(f"{path}: graph inputs/outputs {got_in} -> {got_out} do not match the manifest's "
+                                f"{want_in} -> {want_out}")
+        for side, wanted, ports in (("input", spec.inputs, session.get_inputs()),
+                                    ("output", spec.outputs, session.get_outputs())):
+            for tensor, port in zip(wanted, ports):
+                problem = tensor_mismatch(tensor, port)
+                if problem:
+                    raise ManifestError(f"{path}: graph {name!r} {side} {tensor.name!r}: {problem}")
 
     def category_index(self, name: str) -> int:
         try:
@@ -205,9 +239,7 @@ class PoseSession:
         feeds = {"rgb": rgb, "points": points, "choose_idx": choose_idx}
         for level, idx in enumerate(fps_idx):
             feeds[f"fps_idx{level}"] = np.ascontiguousarray(idx, dtype=np.int64)
-        encoder = self.sessions["encoder"]
-        names = [o.name for o in encoder.get_outputs()]
-        encoded = dict(zip(names, encoder.run(None, feeds)))
+        encoded = self._encode(feeds, len(category))
         global_feats, keypoints, centroid = encoded["global_feats"], encoded["keypoints"], encoded["centroid"]
         timing["encoder"] = (time.perf_counter() - start) * 1e3
 
@@ -237,3 +269,40 @@ class PoseSession:
         )
         timing["pose_head"] = (time.perf_counter() - start) * 1e3
         return PoseBatch(rotation, translation, size, kpt_nocs, keypoints + centroid[:, None, :], timing)
+
+    def _encode(self, feeds: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
+        """Encoder outputs by name for the whole batch, run in chunks of at most ``max_batch`` objects."""
+        encoder = self.sessions["encoder"]
+        names = [o.name for o in encoder.get_outputs()]
+        step = batch if self.max_batch is None else self.max_batch
+        if batch <= step:
+            return dict(zip(names, encoder.run(None, feeds)))
+        chunks = [encoder.run(None, {key: value[first:first + step] for key, value in feeds.items()})
+                  for first in range(0, batch, step)]
+        return {name: np.concatenate([chunk[index] for chunk in chunks]) for index, name in enumerate(names)}
+
+
+def tensor_mismatch(spec: TensorSpec, port: object) -> str | None:
+    """How a graph input/output differs from its manifest spec, or None.
+
+    ``port`` is onnxruntime's ``NodeArg`` (or the OpenVINO backend's port): ``type`` like
+    ``'tensor(float)'``, ``shape`` with an int per static axis and a str or None per dynamic one;
+    either may be None where the backend does not say. The manifest's ``"batch"`` axis must be
+    dynamic in the graph; a static manifest size must equal the graph's where the graph's is static
+    (onnxruntime reports some computed output sizes as symbolic, e.g. pose_head's kpt_nocs).
+    """
+    got_type = getattr(port, "type", None)
+    want_type = ORT_TENSOR_TYPES[spec.dtype]
+    if got_type is not None and got_type != want_type:
+        return f"dtype {got_type} in the graph, {spec.dtype} ({want_type}) in the manifest"
+    got_shape = getattr(port, "shape", None)
+    if got_shape is None:
+        return None
+    shown = [d if isinstance(d, int) else "dynamic" for d in got_shape]
+    if len(got_shape) != len(spec.shape):
+        return f"rank {len(got_shape)} {shown} in the graph, {len(spec.shape)} {list(spec.shape)} in the manifest"
+    for got, want in zip(got_shape, spec.shape):
+        static = isinstance(got, int)
+        if (want == BATCH_AXIS and static) or (want != BATCH_AXIS and static and got != want):
+            return f"shape {shown} in the graph, {list(spec.shape)} in the manifest"
+    return None
