@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
 
-from mempose.runtime.manifest import CAMERA_INTRINSICS, REAL275_INTRINSICS, RGB_MEAN, RGB_STD
+from mempose.conventions import CAMERA25_INTRINSICS, REAL275_INTRINSICS, RGB_MEAN, RGB_STD, Intrinsics
 
 __all__ = [
     "CAMERA25",
@@ -57,47 +56,9 @@ class InstanceError(ValueError):
     """One object instance cannot be turned into network inputs (too few points, bad box ...)."""
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels: focal lengths ``fx``, ``fy`` and principal point ``cx``, ``cy``.
-
-    ``Intrinsics.REAL275`` and ``Intrinsics.CAMERA25`` are the NOCS datasets' cameras (640x480).
-    """
-
-    REAL275: ClassVar["Intrinsics"]
-    CAMERA25: ClassVar["Intrinsics"]
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    def __post_init__(self) -> None:
-        for name in ("fx", "fy", "cx", "cy"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(value):
-                raise ValueError(f"intrinsics {name} must be a finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any]) -> "Intrinsics":
-        """From a dict with keys fx, fy, cx, cy (extra keys such as depth_scale are ignored)."""
-        return cls(*(float(data[k]) for k in ("fx", "fy", "cx", "cy")))
-
-    def to_dict(self) -> dict[str, float]:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
-
-    def as_matrix(self) -> np.ndarray:
-        """The 3x3 camera matrix K (float64) that maps camera points to homogeneous pixels (u, v, 1)."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-
-REAL275 = Intrinsics.from_mapping(REAL275_INTRINSICS)
-CAMERA25 = Intrinsics.from_mapping(CAMERA_INTRINSICS)
-Intrinsics.REAL275 = REAL275
-Intrinsics.CAMERA25 = CAMERA25
+# The NOCS cameras under their short names (the class itself lives in mempose.conventions).
+REAL275 = REAL275_INTRINSICS
+CAMERA25 = CAMERA25_INTRINSICS
 
 
 # --------------------------------------------------------------------------------------------- crop
