@@ -24,7 +24,15 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from mempose.conventions import CAMERA25_INTRINSICS, REAL275_INTRINSICS, RGB_MEAN, RGB_STD, Intrinsics
+from mempose.conventions import (
+    CAMERA25_INTRINSICS,
+    DEFAULT_MAX_DEPTH,
+    DEFAULT_MIN_VALID_POINTS,
+    REAL275_INTRINSICS,
+    RGB_MEAN,
+    RGB_STD,
+    Intrinsics,
+)
 
 __all__ = [
     "CAMERA25",
@@ -46,7 +54,7 @@ __all__ = [
 CROP_STEP = 40
 MAX_CROP_SIDE = 440
 # IP-Basic as configured by AG-Pose (utils/data_utils.py: fill_missing -> fill_in_multiscale).
-FILL_MAX_DEPTH = 3.0  # metres; depth is inverted as max_depth - z so that dilation favours near surfaces
+FILL_MAX_DEPTH = DEFAULT_MAX_DEPTH  # metres; depth is inverted as max_depth - z so dilation favours near surfaces
 _FILL_EPS = 0.01  # metres; inverted values at or below this count as empty
 _NEAR_LIMIT = 1.0  # metres; 0.01 < z <= 1 is dilated with the 7x7 cross, 1 < z <= 2 the 5x5, z > 2 the 3x3
 _MED_LIMIT = 2.0
@@ -111,13 +119,15 @@ def crop_and_resize(rgb: np.ndarray, crop_box: Sequence[int], image_size: int = 
     return cv2.resize(crop, (image_size, image_size), interpolation=cv2.INTER_LINEAR)
 
 
-def normalise_rgb(crop_uint8_rgb: np.ndarray) -> np.ndarray:
-    """(S, S, 3) uint8 RGB crop -> (3, S, S) float32: /255, then ImageNet (x - mean) / std per channel."""
+def normalise_rgb(crop_uint8_rgb: np.ndarray, mean: Sequence[float] = RGB_MEAN,
+                  std: Sequence[float] = RGB_STD) -> np.ndarray:
+    """(S, S, 3) uint8 RGB crop -> (3, S, S) float32: /255, then (x - mean) / std per channel (ImageNet's
+    by default; a model directory's manifest gives its own)."""
     crop = np.asarray(crop_uint8_rgb)
     if crop.ndim != 3 or crop.shape[2] != 3 or crop.dtype != np.uint8:
         raise ValueError(f"expected an (S, S, 3) uint8 RGB crop, got {crop.shape} {crop.dtype}")
-    mean = np.asarray(RGB_MEAN, dtype=np.float32)
-    std = np.asarray(RGB_STD, dtype=np.float32)
+    mean = np.asarray(mean, dtype=np.float32)
+    std = np.asarray(std, dtype=np.float32)
     scaled = crop.astype(np.float32) / np.float32(255.0)
     return np.ascontiguousarray(((scaled - mean) / std).transpose(2, 0, 1), dtype=np.float32)
 
@@ -312,8 +322,11 @@ def instance_inputs(
     num_points: int = 1024,
     image_size: int = 224,
     rng: np.random.Generator | None = None,
-    min_points: int = 16,
+    min_points: int = DEFAULT_MIN_VALID_POINTS,
     fill_holes: bool = True,
+    rgb_mean: Sequence[float] = RGB_MEAN,
+    rgb_std: Sequence[float] = RGB_STD,
+    max_depth: float = FILL_MAX_DEPTH,
 ) -> dict[str, Any]:
     """Network inputs of one object instance (AG-Pose ``TestDataset`` / ``TrainingDataset`` rule).
 
@@ -336,6 +349,8 @@ def instance_inputs(
         rng: NumPy Generator for the sampling (deterministic for a seed); None -> default_rng(0).
         min_points: fewer valid pixels than this raise :class:`InstanceError`.
         fill_holes: run the IP-Basic hole filling first.
+        rgb_mean, rgb_std: the crop's normalisation (:func:`normalise_rgb`).
+        max_depth: the hole filling's depth limit in metres (farther depth is dropped).
 
     Returns:
         dict with ``rgb`` (3, S, S) float32 ImageNet-normalised, ``rgb_crop`` (S, S, 3) uint8 (before
@@ -358,7 +373,7 @@ def instance_inputs(
         raise InstanceError(f"num_points and image_size must be positive, got {num_points}, {image_size}")
     if rng is None:
         rng = np.random.default_rng(0)
-    depth = prepare_depth(depth_m, fill_holes=fill_holes)
+    depth = prepare_depth(depth_m, fill_holes=fill_holes, max_depth=max_depth)
     y1, x1, y2, x2 = square_crop_box(bbox, image_hw)
     side = y2 - y1
 
@@ -376,7 +391,7 @@ def instance_inputs(
 
     crop = crop_and_resize(rgb, (y1, x1, y2, x2), image_size)
     return {
-        "rgb": normalise_rgb(crop),
+        "rgb": normalise_rgb(crop, rgb_mean, rgb_std),
         "rgb_crop": crop,
         "points": backproject(depth, intrinsics, pixel_rows, pixel_cols),
         "choose_idx": grid_choose_idx(crop_rows, crop_cols, side, image_size),
