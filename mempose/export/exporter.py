@@ -5,16 +5,33 @@ every graph with ``onnx.checker`` and for custom ops, writes the memory buffers 
 writes ``manifest.json`` with the sha256 of every file, and then verifies the exported directory: the
 onnxruntime pipeline (:class:`mempose.runtime.session.PoseSession`, the same code ``mempose-run`` uses)
 against torch ``forward`` on random valid inputs, in frozen and in updating memory mode, frame after
-frame, including the memory state. The directory is assembled in a temporary sibling and moved into
-place at the end, so an interrupted export never leaves a half-written model under the final name.
+frame, including the memory state.
+
+The output directory is never anything but ours (:func:`check_output_dir`, before the checkpoint is
+read): a new path, an empty directory, or with ``overwrite`` a mempose model directory that holds only
+its own files. The model is built in ``.<name>.mempose-staging-XXXXXXXX/model`` beside the target; that
+hidden staging directory also holds a marker (``staging.json``: tool, target name, pid, host). While the
+export works, the staged ``manifest.json`` says ``"status": "staging"`` (``load_manifest`` refuses it);
+after verification and int8 it is written once more with ``"status": "complete"``, and only then is the
+model swapped in: the old directory is renamed to ``staging/previous``, the staged one to the target,
+and the staging directory (with the old model) is removed after that. A failure, Ctrl-C or SIGTERM
+(which raises ``SystemExit(143)`` during the export) removes the staging directory and puts a
+half-swapped old model back. What a SIGKILL leaves is hidden, has no complete manifest, and is removed
+by the next export to the same target (only directories with this prefix and our marker, written by a
+process that no longer runs).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import datetime
+import json
 import os
 import shutil
+import signal
+import socket
 import tempfile
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -27,7 +44,9 @@ import torch
 
 import mempose
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
-from mempose.export.quantize import DEFAULT_TEST_OBJECTS, Int8Report, quantize_model_dir, refusal_message
+from mempose.atomic import fsync_directory
+from mempose.export.quantize import (DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir,
+                                     refusal_message)
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
@@ -35,10 +54,14 @@ from mempose.runtime.manifest import (
     BANK_NAME,
     CAMERA_INTRINSICS,
     MANIFEST_FORMAT,
+    MANIFEST_NAME,
     MANIFEST_VERSION,
+    MAX_MANIFEST_BYTES,
     REAL275_INTRINSICS,
     RGB_MEAN,
     RGB_STD,
+    STATUS_COMPLETE,
+    STATUS_STAGING,
     write_manifest,
 )
 from mempose.runtime.session import PoseSession
@@ -48,9 +71,22 @@ VERIFY_TOLERANCE = 1e-4
 STANDARD_DOMAINS = ("", "ai.onnx")
 POSE_OUTPUTS = ("rotation", "translation", "size", "kpt_nocs")
 
+# The staging directory beside the target (module doc): .<name>.mempose-staging-XXXXXXXX/
+STAGING_INFIX = ".mempose-staging-"
+STAGING_MARKER = "staging.json"
+STAGED_MODEL = "model"  # the new model directory, inside the staging directory
+PREVIOUS_MODEL = "previous"  # the replaced model, kept here until the new one is in place
+MARKER_TOOL = "mempose-export"
+MAX_MARKER_BYTES = 4096
+FOREIGN_NAMES_SHOWN = 3
+
 
 class ExportError(RuntimeError):
     """The export could not produce a valid model directory."""
+
+
+class OutputDirRefused(ExportError):
+    """The output path is not ours to (re)place; raised before any work (``mempose-export`` exits 2)."""
 
 
 @dataclass
@@ -210,6 +246,7 @@ def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset
     return {
         "format": MANIFEST_FORMAT,
         "format_version": MANIFEST_VERSION,
+        "status": STATUS_STAGING,  # STATUS_COMPLETE only in the one final write (write_final_manifest)
         "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "source_checkpoint": checkpoint.name,
         "config": cfg.to_dict(),
@@ -263,7 +300,7 @@ def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2
     for mode in ("frozen", "update"):
         torch_model = copy.deepcopy(model).eval()
         torch_model.set_inference_memory(mode)
-        session = PoseSession(out_dir, memory_mode=mode)
+        session = PoseSession(out_dir, memory_mode=mode, **EXPORT_CHECK)
         rng = np.random.default_rng(seed)
         for _ in range(frames):
             inputs = random_valid_inputs(model, batch, rng)
@@ -287,7 +324,7 @@ def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2
                 if not np.array_equal(state["fill"], torch_model.memory.fill.numpy()):
                     diffs[f"{mode}/memory_fill"] = float("inf")
     if model.memory is not None:  # the read graph on warm random rows (an empty bank would skip it)
-        session = PoseSession(out_dir)
+        session = PoseSession(out_dir, **EXPORT_CHECK)
         rng = np.random.default_rng(seed + 1)
         glob = rng.normal(size=(batch, model.config.num_keypoints, model.config.feat_dim)).astype(np.float32)
         rows = rng.normal(size=(batch, model.memory.length, model.memory.entry_dim)).astype(np.float32)
@@ -300,6 +337,172 @@ def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2
     return diffs
 
 
+def staging_prefix(target: Path) -> str:
+    return f".{target.name}{STAGING_INFIX}"
+
+
+def model_dir_files(directory: Path) -> set[str] | None:
+    """The files a mempose model directory's manifest lists (manifest included); None: not a model dir."""
+    path = directory / MANIFEST_NAME
+    if path.is_symlink() or not path.is_file() or path.stat().st_size > MAX_MANIFEST_BYTES:
+        return None
+    try:
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
+        return None
+    listed = data.get("files")
+    if not isinstance(listed, (dict, list)) or not all(isinstance(name, str) for name in listed):
+        return None
+    return {*listed, MANIFEST_NAME}
+
+
+def check_output_dir(checkpoint: Path, target: Path, overwrite: bool) -> Path:
+    """The resolved output directory, or :class:`OutputDirRefused` when it is not ours to (re)place.
+
+    Usable: a path that does not exist, an empty directory, or (only with ``overwrite``) a mempose model
+    directory that holds nothing but its manifest and the files it lists. Refused: a symbolic link, a
+    file, the checkpoint's own directory or one above it (``-o .``), any other non-empty directory, and
+    a place where no directory can be made.
+    """
+    if target.is_symlink():
+        raise OutputDirRefused(f"{target}: is a symbolic link; give the model directory itself")
+    resolved = target.resolve()
+    real_checkpoint = checkpoint.resolve()
+    if resolved == real_checkpoint or resolved in real_checkpoint.parents:
+        raise OutputDirRefused(f"{target}: the checkpoint {checkpoint} lies there; choose an output directory "
+                               f"that does not contain it")
+    if not resolved.exists():
+        existing = next(parent for parent in resolved.parents if parent.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise OutputDirRefused(f"{target}: cannot create a directory there ({existing} is not a writable "
+                                   f"directory)")
+        return resolved
+    if not resolved.is_dir():
+        raise OutputDirRefused(f"{target}: exists and is not a directory; choose another output directory")
+    if not os.access(resolved.parent, os.W_OK | os.X_OK):
+        raise OutputDirRefused(f"{target}: its folder {resolved.parent} is not writable")
+    with os.scandir(resolved) as entries:
+        if next(entries, None) is None:
+            return resolved  # an empty directory may be used
+    listed = model_dir_files(resolved)
+    if listed is None:
+        raise OutputDirRefused(f"{target}: is a non-empty directory and not a mempose model directory; choose "
+                               f"another output directory")
+    if not overwrite:
+        raise OutputDirRefused(f"{target}: a mempose model directory exists there; pass --overwrite to replace it")
+    foreign: list[str] = []
+    with os.scandir(resolved) as entries:
+        for entry in entries:
+            if entry.name not in listed or not entry.is_file(follow_symlinks=False):
+                foreign.append(entry.name)
+                if len(foreign) > FOREIGN_NAMES_SHOWN:
+                    break
+    if foreign:
+        shown = ", ".join(sorted(foreign)[:FOREIGN_NAMES_SHOWN]) + (", ..." if len(foreign) > FOREIGN_NAMES_SHOWN else "")
+        raise OutputDirRefused(f"{target}: the model directory also holds what mempose-export did not write "
+                               f"({shown}); move it away first")
+    return resolved
+
+
+def make_staging_dir(target: Path) -> Path:
+    """A new hidden staging directory beside ``target`` with its marker and an empty ``model/``."""
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(target), dir=target.parent))
+    marker = {"tool": MARKER_TOOL, "target": target.name, "pid": os.getpid(), "host": socket.gethostname()}
+    (staging / STAGING_MARKER).write_text(json.dumps(marker) + "\n")
+    (staging / STAGED_MODEL).mkdir()  # umask applies: a normal folder once moved (mkdtemp's is private)
+    return staging
+
+
+def discard_staging_dir(staging: Path, target: Path) -> None:
+    """Remove a staging directory; a swap that stopped half-way first gets the previous model back."""
+    previous = staging / PREVIOUS_MODEL
+    if os.path.lexists(previous) and os.path.lexists(staging / STAGED_MODEL):
+        # the old model was moved aside but the new one not in: the old one exists only here
+        if os.path.lexists(target):
+            raise ExportError(f"{staging}: holds the previous model ({previous}) and {target} exists; move one "
+                              f"of them by hand")
+        os.rename(previous, target)
+    shutil.rmtree(staging)
+
+
+def _left_by_stopped_export(staging: Path, target: Path) -> bool:
+    """Whether ``staging`` holds our marker for ``target`` from a process no longer running on this host."""
+    marker = staging / STAGING_MARKER
+    try:
+        if marker.is_symlink() or not marker.is_file() or marker.stat().st_size > MAX_MARKER_BYTES:
+            return False
+        data = json.loads(marker.read_bytes())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(data, dict) or data.get("tool") != MARKER_TOOL or data.get("target") != target.name:
+        return False
+    pid = data.get("pid")
+    if data.get("host") != socket.gethostname() or not isinstance(pid, int) or pid <= 0:
+        return False  # another machine's (shared folder) or not ours: leave it
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False  # someone else's running process
+    return False  # still running: a concurrent export
+
+
+def remove_stale_staging(target: Path, log: Callable[[str], None] = print) -> None:
+    """Remove the staging directories that interrupted exports to ``target`` left (SIGKILL, power loss)."""
+    prefix = staging_prefix(target)
+    with os.scandir(target.parent) as entries:
+        stale = [Path(entry.path) for entry in entries
+                 if entry.name.startswith(prefix) and entry.is_dir(follow_symlinks=False)
+                 and _left_by_stopped_export(Path(entry.path), target)]
+    for staging in stale:
+        try:
+            discard_staging_dir(staging, target)
+        except (OSError, ExportError) as exc:
+            log(f"left {staging} in place: {exc}")
+        else:
+            log(f"removed {staging}, left by an interrupted export")
+
+
+def write_final_manifest(model_dir: Path) -> dict:
+    """The one write of the complete manifest (after verification and int8), hashes checked again."""
+    data = json.loads((model_dir / MANIFEST_NAME).read_text())
+    data["files"] = list(data["files"])
+    data["status"] = STATUS_COMPLETE
+    write_manifest(model_dir, data)
+    return data
+
+
+def swap_in(staging: Path, target: Path) -> None:
+    """Move the staged model to ``target``; an existing one goes to ``staging/previous`` first."""
+    if target.exists():
+        os.rename(target, staging / PREVIOUS_MODEL)
+    os.rename(staging / STAGED_MODEL, target)  # on failure discard_staging_dir puts the old one back
+    fsync_directory(target.parent)
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup runs as it does on Ctrl-C.
+
+    Only in the main thread (the only one Python delivers signals to); the previous handler comes back.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_exit(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, raise_exit)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
 def export_model(
     checkpoint: str | os.PathLike,
     out_dir: str | os.PathLike | None = None,
@@ -310,9 +513,12 @@ def export_model(
     int8: bool = False,
     int8_force: bool = False,
     int8_objects: int = DEFAULT_TEST_OBJECTS,
+    overwrite: bool = False,
 ) -> ExportReport:
     """Export ``checkpoint`` to ``out_dir`` (default :func:`default_out_dir`) and verify it.
 
+    Raises :class:`OutputDirRefused` before reading the checkpoint when ``out_dir`` is not ours to
+    (re)place (:func:`check_output_dir`; an existing model directory needs ``overwrite``).
     Raises :class:`ExportError` when a graph is invalid or, with ``verify``, when any difference
     exceeds 1e-4; the directory is still written then (its manifest records the failed check).
     With ``int8`` (or ``int8_force``) int8 graphs are added and checked against fp32 on
@@ -321,43 +527,42 @@ def export_model(
     """
     start = time.perf_counter()
     checkpoint = Path(checkpoint)
+    requested = Path(out_dir) if out_dir is not None else default_out_dir(checkpoint)
+    target = check_output_dir(checkpoint, requested, overwrite)
     model = MemPose.from_checkpoint(checkpoint)
-    target = Path(out_dir) if out_dir is not None else default_out_dir(checkpoint)
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes it private; the model dir is a normal folder
-    try:
-        log(f"exporting {checkpoint} (preset {model.config.preset}) to {target}")
-        files = export_graphs(model, staging, opset)
-        if model.memory is not None:
-            export_bank(model, staging / BANK_NAME)
-        data = manifest_data(model, files, checkpoint, opset,
-                             image_features=image_feature_tensor(staging / files["encoder"]))
-        write_manifest(staging, data)
-        diffs: dict[str, float] = {}
-        verified = None
-        if verify:
-            log("verifying onnxruntime + NumPy bank against torch (frozen and updating memory):")
-            diffs = verify_export(model, staging, frames=verify_frames, log=log)
-            verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
-            data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs}
-            write_manifest(staging, data)
-        int8_report = None
-        if (int8 or int8_force) and verified is False:
-            log("int8: skipped, the fp32 graphs failed their verification")
-        elif int8 or int8_force:
-            log("quantizing to int8 (dynamic, QInt8 per-channel weights) and checking it against fp32:")
-            int8_report = quantize_model_dir(staging, objects=int8_objects, force=int8_force, log=log)
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    int8_files = int8_report.files if int8_report is not None else []
-    sizes = {name: (target / name).stat().st_size for name in [*data["files"], *int8_files, "manifest.json"]}
+    remove_stale_staging(target, log)
+    with sigterm_raises():
+        staging = make_staging_dir(target)
+        try:
+            staged = staging / STAGED_MODEL
+            log(f"exporting {checkpoint} (preset {model.config.preset}) to {target}")
+            files = export_graphs(model, staged, opset)
+            if model.memory is not None:
+                export_bank(model, staged / BANK_NAME)
+            data = manifest_data(model, files, checkpoint, opset,
+                                 image_features=image_feature_tensor(staged / files["encoder"]))
+            write_manifest(staged, data)
+            diffs: dict[str, float] = {}
+            verified = None
+            if verify:
+                log("verifying onnxruntime + NumPy bank against torch (frozen and updating memory):")
+                diffs = verify_export(model, staged, frames=verify_frames, log=log)
+                verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
+                data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs}
+                write_manifest(staged, data)
+            int8_report = None
+            if (int8 or int8_force) and verified is False:
+                log("int8: skipped, the fp32 graphs failed their verification")
+            elif int8 or int8_force:
+                log("quantizing to int8 (dynamic, QInt8 per-channel weights) and checking it against fp32:")
+                int8_report = quantize_model_dir(staged, objects=int8_objects, force=int8_force, log=log)
+            data = write_final_manifest(staged)
+            check_output_dir(checkpoint, requested, overwrite)  # again: the folder may have changed meanwhile
+            swap_in(staging, target)
+        finally:
+            discard_staging_dir(staging, target)
+    sizes = {name: (target / name).stat().st_size for name in [*data["files"], MANIFEST_NAME]}
     report = ExportReport(target, time.perf_counter() - start, sizes, diffs, verified, int8_report)
     for name, size in sizes.items():
         log(f"  {name:18s} {size / 1e6:9.3f} MB")

@@ -13,11 +13,17 @@ Layout (format version 1)::
     }
 
 Writes are atomic (temporary file in the same directory, fsync, rename) so an interrupted save never
-leaves a truncated checkpoint under the final name.
+leaves a truncated checkpoint under the final name; the temporary file a SIGKILL left behind is removed
+by the next save to the same path. Reads use ``torch.load(weights_only=True)``: a pickle that asks for
+anything but tensors and plain data (a ``__reduce__`` calling ``os.system``) is refused unrun, with one
+line naming the file and what it asked for.
 """
 from __future__ import annotations
 
 import os
+import pickle
+import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +39,57 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable, or not a MemPose checkpoint we can read."""
 
 
+# torch's weights-only refusal starts with this, then advises weights_only=False (which would run the pickle)
+WEIGHTS_ONLY_REFUSAL = "Weights only load failed"
+REFUSED_GLOBAL = re.compile(r"unsupported GLOBAL (\S+)")
+
+
+def stale_temp_pattern(path: Path) -> re.Pattern[str]:
+    """Names of :func:`mempose.atomic.atomic_write`'s temporary files for ``path``.
+
+    Exactly ``mkstemp(prefix=f".{name}.", suffix=".tmp")``: the prefix, 8 characters of tempfile's
+    alphabet, the suffix.
+    """
+    return re.compile(re.escape(f".{path.name}.") + r"[a-z0-9_]{8}" + re.escape(".tmp"))
+
+
+def remove_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files that killed atomic writes of ``path`` left; returns what was removed.
+
+    Only regular files whose names match :func:`stale_temp_pattern` exactly. Saves of one checkpoint
+    are not run concurrently (the trainer's rank 0 saves), so such a file is never a live write.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    pattern = stale_temp_pattern(path)
+    removed = []
+    with os.scandir(path.parent) as entries:
+        for entry in entries:
+            if pattern.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
+                try:
+                    os.unlink(entry.path)
+                except FileNotFoundError:
+                    continue
+                removed.append(Path(entry.path))
+    return removed
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save`` through :func:`mempose.atomic.atomic_write` (temporary file, fsync, rename)."""
+    remove_stale_temps(path)
     atomic_write(path, lambda handle: torch.save(obj, handle))
+
+
+def load_error_reason(exc: Exception) -> str:
+    """One line saying why torch could not load a file (its weights-only advice left out)."""
+    text = str(exc).strip()
+    if isinstance(exc, pickle.UnpicklingError) and text.startswith(WEIGHTS_ONLY_REFUSAL):
+        found = REFUSED_GLOBAL.search(text)
+        asked = f"it asks for {found.group(1)}" if found else "it holds more than tensors and plain data"
+        return f"refused, not loaded: {asked}, which could run code (only weights-only checkpoints are read)"
+    first_line = text.splitlines()[0] if text else ""
+    return f"not a readable torch checkpoint ({type(exc).__name__}: {first_line})"
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -44,9 +98,11 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file not found")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated / foreign files
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # e.g. torch's note on a foreign pickle protocol
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated / foreign / hostile files
+        raise CheckpointError(f"{path}: {load_error_reason(exc)}") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a MemPose checkpoint (missing format tag {CHECKPOINT_FORMAT!r})")
     version = payload.get("format_version")
@@ -59,6 +115,24 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         if key not in payload:
             raise CheckpointError(f"{path}: checkpoint lacks the {key!r} entry")
     return payload
+
+
+def check_replaceable(path: str | os.PathLike) -> None:
+    """Raise :class:`CheckpointError` unless the existing ``path`` is a MemPose checkpoint we may replace.
+
+    ``--overwrite`` of mempose-init and mempose-train replaces only what they wrote: a regular file
+    that reads as a MemPose checkpoint (never a link, a folder or another file).
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise CheckpointError(f"{path}: is a symbolic link; give the checkpoint file itself")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: exists and is not a file; choose another --out")
+    try:
+        read_checkpoint(path)
+    except CheckpointError:
+        raise CheckpointError(f"{path}: is not a MemPose checkpoint, so --overwrite does not replace it; choose "
+                              f"another --out") from None
 
 
 def make_checkpoint(

@@ -7,12 +7,13 @@ The starting point for training and what the speed and export tests use::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
 import torch
 
-from mempose.model.checkpoint import CheckpointError
+from mempose.model.checkpoint import CheckpointError, check_replaceable
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
 
@@ -21,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mempose-init", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", required=True, choices=sorted(PRESETS), help="network preset")
     parser.add_argument("--out", required=True, help="checkpoint path to write (atomically)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out")
     parser.add_argument("--dinov2", default=None, help="official dinov2_vits14_pretrain.pth (vits14 preset)")
     parser.add_argument("--resnet18", default=None, help="ImageNet ResNet-18 state dict (resnet18 preset)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initialisation")
@@ -36,6 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.resnet18 and config.image_backbone != "resnet18":
         print(f"mempose-init: --resnet18 applies to the resnet18 preset, not {args.preset}", file=sys.stderr)
         return 2
+    if os.path.lexists(args.out):
+        try:
+            if not args.overwrite:
+                raise CheckpointError(f"{args.out}: exists; pass --overwrite to replace it")
+            check_replaceable(args.out)
+        except CheckpointError as exc:
+            print(f"mempose-init: {exc}", file=sys.stderr)
+            return 2
     torch.manual_seed(args.seed)
     try:
         model = MemPose(config, dinov2_weights=args.dinov2)

@@ -9,6 +9,15 @@ What makes resume exact (bit-for-bit on the same machine and thread count):
   are saved; so are the global torch RNG (dropout), the optimizer, the scheduler and the iteration;
 * the memory buffers are part of the model state dict.
 
+Before any work :func:`check_settings` refuses (``mempose-train`` exits 2 with one line) settings that
+cannot train (non-positive counts, missing ``--data`` folders) and an existing ``--out`` that would be
+replaced without being asked: it needs ``--resume`` (continue it) or ``--overwrite`` (train from the
+start over it; only a MemPose checkpoint is replaced). ``--resume`` needs a mempose-train checkpoint
+(optimizer, scheduler and RNG state) of the same network config (preset, memory length, ...; the
+``--init`` checkpoint's with ``--init``) and the same ``RESUME_SETTINGS`` (batch, seed, learning rates,
+cycles: the saved scheduler and batch order would silently override or break the new ones); ``--iters``
+may grow. ``--resume`` without an existing ``--out`` starts from the beginning.
+
 Multi-GPU: run under ``torchrun``; rank r takes the r-th slice of every global batch, gradients are
 averaged by DDP, and the memory entries of all ranks are gathered (in rank order) before the update,
 which every rank applies with the same noise, so the banks stay identical on every rank.
@@ -16,6 +25,7 @@ which every rank applies with the same noise, so the banks stay identical on eve
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -28,13 +38,20 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from mempose.model.checkpoint import atomic_torch_save, read_checkpoint
-from mempose.model.config import get_preset
+from mempose.atomic import atomic_write_bytes
+from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
+from mempose.model.config import MemPoseConfig, get_preset
 from mempose.model.losses import MemPoseLoss
 from mempose.model.network import MemPose, random_point_augmentation
 from mempose.runtime.fps import fps_index_chain
 
 TARGET_KEYS = ("rotation", "translation", "size", "points", "point_mask")
+POSITIVE_SETTINGS = ("iters", "batch", "save_every", "log_every", "cycles")
+# what a checkpoint needs for --resume (written by save() below)
+RESUME_STATE = ("optimizer", "scheduler", "aug_generator", "memory_generator", "torch_rng", "history")
+# settings a resumed run must share with the checkpoint's run
+RESUME_SETTINGS = ("batch", "seed", "base_lr", "max_lr", "cycles")
+MAX_LOG_LINE_BYTES = 1 << 16  # one history record is ~200 bytes
 
 
 @dataclass
@@ -53,6 +70,7 @@ class TrainSettings:
     log_every: int = 10
     workers: int = 0
     resume: bool = False
+    overwrite: bool = False  # train from the start over an existing ``out`` (a MemPose checkpoint)
     memory_length: int | None = None  # override of the preset (0 = the no-memory baseline)
     device: str = "auto"
     threads: int | None = None
@@ -114,6 +132,122 @@ def make_scheduler(optimizer: torch.optim.Optimizer, settings: TrainSettings) ->
     )
 
 
+class TrainUsageError(ValueError):
+    """Settings refused before any work (``mempose-train`` exits 2 with this one line)."""
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def check_settings(settings: TrainSettings) -> dict[str, Any] | None:
+    """Refuse what cannot work or would replace a file unasked (module doc); before any work.
+
+    Returns the checkpoint to resume from (``resume`` over an existing ``out``), else None. Raises
+    :class:`TrainUsageError` or :class:`CheckpointError` (an unreadable or refused checkpoint).
+    """
+    for name in POSITIVE_SETTINGS:
+        value = getattr(settings, name)
+        if not isinstance(value, int) or value < 1:
+            raise TrainUsageError(f"{flag(name)} must be a positive integer, not {value!r}")
+    if settings.threads is not None and settings.threads < 1:
+        raise TrainUsageError(f"--threads must be at least 1, not {settings.threads}")
+    for name in ("base_lr", "max_lr"):
+        value = getattr(settings, name)
+        if not math.isfinite(value) or value <= 0:
+            raise TrainUsageError(f"{flag(name)} must be a positive number, not {value!r}")
+    if settings.memory_length is not None and settings.memory_length < 0:
+        raise TrainUsageError(f"--memory-length must be 0 or more, not {settings.memory_length}")
+    if not settings.data:
+        raise TrainUsageError("no --data folder given")
+    for folder in settings.data:
+        if not Path(folder).is_dir():
+            raise TrainUsageError(f"{folder}: --data folder not found")
+    if settings.resume and settings.overwrite:
+        raise TrainUsageError("--resume continues --out and --overwrite trains over it from the start: give one")
+    if settings.init:
+        init_config = checkpoint_config(read_checkpoint(settings.init), settings.init)
+    else:
+        try:
+            init_config = get_preset(settings.preset)
+        except ValueError as exc:
+            raise TrainUsageError(str(exc)) from None
+    if settings.memory_length is not None and settings.memory_length != init_config.memory_length:
+        if settings.init:
+            raise TrainUsageError("--memory-length cannot change the memory of an --init checkpoint")
+        init_config = init_config.replace(memory_length=settings.memory_length)
+    out = Path(settings.out)
+    if not os.path.lexists(out):
+        return None  # also with --resume: a fresh start
+    if settings.overwrite:
+        check_replaceable(out)
+        return None
+    if not settings.resume:
+        raise TrainUsageError(f"{out}: exists; pass --resume to continue it or --overwrite to train from the "
+                              f"start over it")
+    if out.is_symlink() or not out.is_file():
+        raise TrainUsageError(f"{out}: exists and is not a checkpoint file")
+    payload = read_checkpoint(out)
+    check_resumable(payload, out, init_config, settings)
+    return payload
+
+
+def checkpoint_config(payload: dict[str, Any], path: str | os.PathLike) -> MemPoseConfig:
+    try:
+        return MemPoseConfig.from_dict(payload["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: invalid config in checkpoint: {exc}") from None
+
+
+def check_resumable(payload: dict[str, Any], path: Path, config: MemPoseConfig, settings: TrainSettings) -> None:
+    """Raise :class:`TrainUsageError` unless ``settings`` can continue the run saved in ``payload``."""
+    extra = payload.get("extra")
+    missing = [key for key in RESUME_STATE if not isinstance(extra, dict) or key not in extra]
+    if missing:
+        raise TrainUsageError(f"{path}: --resume needs the optimizer and RNG state of a mempose-train checkpoint "
+                              f"and this one has no {missing[0]!r}; start from it with --init instead")
+    meta = payload.get("train_meta")
+    if not isinstance(meta, dict) or not isinstance(meta.get("iterations"), int):
+        raise TrainUsageError(f"{path}: --resume needs the iteration count of a mempose-train checkpoint")
+    saved_config = checkpoint_config(payload, path).to_dict()
+    wanted = config.to_dict()
+    if saved_config != wanted:
+        differing = sorted(key for key in wanted if saved_config.get(key) != wanted[key])
+        key = "preset" if "preset" in differing else differing[0]
+        raise TrainUsageError(f"{path}: was trained with {key} {saved_config.get(key)!r} but this run builds "
+                              f"{wanted[key]!r}; --resume needs the same network")
+    try:
+        saved = json.loads(meta.get("settings", "{}"))
+    except (TypeError, ValueError):
+        saved = {}
+    for name in RESUME_SETTINGS:
+        if isinstance(saved, dict) and name in saved and saved[name] != getattr(settings, name):
+            raise TrainUsageError(f"{path}: was trained with {flag(name)} {saved[name]} but this run asks for "
+                                  f"{getattr(settings, name)}; --resume needs the same value")
+
+
+def check_log_path(log: str, settings: TrainSettings) -> None:
+    """``--log`` is rewritten whole at the end: an existing one needs ``--resume`` (whose history it then
+    holds in full) or ``--overwrite``, and must look like our JSON-lines history."""
+    path = Path(log)
+    if path.resolve() == Path(settings.out).resolve():
+        raise TrainUsageError(f"{log}: --log and --out are the same file")
+    if not os.path.lexists(path):
+        return
+    if not (settings.resume or settings.overwrite):
+        raise TrainUsageError(f"{log}: exists; pass --resume (it then gets the whole history) or --overwrite")
+    if path.is_symlink() or not path.is_file():
+        raise TrainUsageError(f"{log}: exists and is not a file; choose another --log")
+    with open(path, "rb") as handle:
+        first = handle.readline(MAX_LOG_LINE_BYTES)
+    try:
+        record = json.loads(first) if first.strip() else {"iter": 0}
+    except ValueError:
+        record = None
+    if not isinstance(record, dict) or "iter" not in record:
+        raise TrainUsageError(f"{log}: is not a mempose-train loss log, so it is not replaced; choose another --log")
+
+
 def build_model(settings: TrainSettings) -> MemPose:
     if settings.init:
         model = MemPose.from_checkpoint(settings.init)
@@ -130,6 +264,7 @@ def build_model(settings: TrainSettings) -> MemPose:
 def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     """Run (or resume) training; returns a summary. ``dataset`` defaults to NocsTrainDataset(settings.data)."""
     rank, world = _dist_info()
+    resume_payload = check_settings(settings)
     if settings.threads:
         torch.set_num_threads(settings.threads)
     device = torch.device("cuda" if settings.device == "auto" and torch.cuda.is_available() else
@@ -139,12 +274,11 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         torch.cuda.set_device(device)
     if settings.batch % world:
         raise ValueError(f"global batch {settings.batch} is not divisible by {world} ranks")
+    model = build_model(settings).to(device)
     if dataset is None:
         from mempose.data.dataset import NocsTrainDataset
 
         dataset = NocsTrainDataset(settings.data, seed=settings.seed)
-
-    model = build_model(settings).to(device)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=settings.base_lr, weight_decay=0.0)
@@ -157,8 +291,8 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     start_iter = 0
     out_path = Path(settings.out)
 
-    if settings.resume and out_path.exists():
-        payload = read_checkpoint(out_path)
+    if resume_payload is not None:
+        payload = resume_payload
         model.load_state_dict(payload["state_dict"])
         extra = payload["extra"]
         optimizer.load_state_dict(extra["optimizer"])
@@ -266,7 +400,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iters", type=int, required=True)
     parser.add_argument("--batch", type=int, default=16, help="global batch size")
     parser.add_argument("--out", required=True, help="checkpoint to write (atomically, periodically)")
-    parser.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run saved in --out (same network, batch, seed, learning rates and "
+                             "cycles; --iters may grow); when --out does not exist yet, start from the beginning")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="train from the start over an existing --out (only a MemPose checkpoint) and --log")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--log-every", type=int, default=10)
@@ -275,8 +413,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cycles", type=int, default=3)
     parser.add_argument("--memory-length", type=int, default=None, help="override L (0 = no memory)")
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--log", default=None, help="also write the loss history as JSON lines here")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (at least 1)")
+    parser.add_argument("--log", default=None,
+                        help="also write the loss history as JSON lines here (an existing one needs --resume "
+                             "or --overwrite)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
@@ -286,13 +426,15 @@ def main(argv: list[str] | None = None) -> int:
     settings = TrainSettings(
         data=args.data, out=args.out, preset=args.preset, init=args.init, iters=args.iters, batch=args.batch,
         base_lr=args.base_lr, max_lr=args.max_lr, cycles=args.cycles, seed=args.seed,
-        save_every=args.save_every, log_every=args.log_every, resume=args.resume,
+        save_every=args.save_every, log_every=args.log_every, resume=args.resume, overwrite=args.overwrite,
         memory_length=args.memory_length, device=args.device, threads=args.threads,
         progress=not args.no_progress, extra_meta={"command": " ".join(sys.argv)},
     )
     try:
+        if args.log:
+            check_log_path(args.log, settings)
         summary = train(settings)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError) as exc:  # TrainUsageError and CheckpointError among them
         print(f"mempose-train: {exc}", file=sys.stderr)
         return 2
     finally:
@@ -300,9 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             dist.destroy_process_group()
     if summary["rank"] == 0:
         if args.log:
-            with open(args.log, "w") as handle:
-                for record in summary["history"]:
-                    handle.write(json.dumps(record) + "\n")
+            atomic_write_bytes(args.log, "".join(json.dumps(record) + "\n" for record in summary["history"]).encode())
         last = summary["history"][-1] if summary["history"] else {}
         print(f"trained to iteration {summary['iterations']} in {summary['seconds']:.0f} s; last losses "
               + ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("iter",)))
