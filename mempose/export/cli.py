@@ -3,7 +3,8 @@
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
 says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),
 2 usage error, an output path that is not ours to replace (checked before anything is read), or an
-unreadable or refused checkpoint. SIGTERM during the export exits 143 after removing its staging folder.
+unreadable or refused checkpoint. Ctrl-C exits 130 and SIGTERM 143, after removing the staging folder
+(an existing model directory stays as it was unless the new one was already in place).
 """
 from __future__ import annotations
 
@@ -54,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     except ExportError as exc:
         print(f"mempose-export: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # the exporter has removed its staging folder by now
+        print("mempose-export: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 
