@@ -793,8 +793,8 @@ def test_cli_single_dict_pickle_and_corrected_iou(tmp_path, capsys):
     out_json = tmp_path / "o.json"
     assert cli.main([str(tmp_path / "frame.pkl"), "--json", str(out_json)]) == 0
     assert json.loads(out_json.read_text())["per_class"]["camera"]["IoU75"] == pytest.approx(100.0, abs=1e-4)
-    # Corrected IoU of the same pair is 0.6: IoU75 fails, IoU50 passes.
-    assert cli.main([str(tmp_path / "frame.pkl"), "--iou", "corrected", "--json", str(out_json)]) == 0
+    # Corrected IoU of the same pair is 0.6: IoU75 fails, IoU50 passes (--overwrite: the same OUT again).
+    assert cli.main([str(tmp_path / "frame.pkl"), "--iou", "corrected", "--json", str(out_json), "--overwrite"]) == 0
     camera = json.loads(out_json.read_text())["per_class"]["camera"]
     assert camera["IoU75"] == 0.0 and camera["IoU50"] == pytest.approx(100.0, abs=1e-4)
     assert "corrected" in capsys.readouterr().out

@@ -5,6 +5,15 @@ The file formats are specified in ``docs/data_formats.md``. A :class:`Frame` hol
 RGB-D frame with its instance masks and the list of instances to process; every read failure raises
 :class:`FrameError` with the offending file and the reason.
 
+Hostile files: pickles go through :mod:`mempose.safe_pickle` (they never run code). Images are
+sized from their header before they are decoded: PNG (IHDR), JPEG (SOF marker) and TIFF (first
+IFD) headers are read here, and an image of more than ``max_pixels`` pixels (default
+:data:`MAX_IMAGE_PIXELS`) is refused without decoding it, as is a file larger than an image of its
+claimed size can be (:data:`IMAGE_BYTES_PER_PIXEL` per pixel plus :data:`IMAGE_METADATA_BYTES`).
+A file whose header these readers cannot parse (another format OpenCV knows, or a JPEG without a
+height before its scan) is decoded only when it is at most :data:`UNPARSED_IMAGE_MAX_BYTES`: an
+uncompressed one then decodes to about its size, a compressed one to at most OpenCV's own limit.
+
 Conventions
 -----------
 * ``rgb`` (H, W, 3) uint8 **RGB** (converted from OpenCV's BGR), ``depth_m`` (H, W) float32 metres
@@ -17,9 +26,9 @@ Conventions
 from __future__ import annotations
 
 import json
+import math
 import os
-import pickle
-import pickletools
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, NamedTuple, Sequence
@@ -29,13 +38,16 @@ import numpy as np
 
 from mempose.data.preprocess import CAMERA25, REAL275, Intrinsics
 from mempose.model.config import NOCS_CATEGORIES
+from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
 __all__ = [
     "CAMERA_NO_DEPTH",
+    "MAX_IMAGE_PIXELS",
     "Frame",
     "FrameError",
     "Instance",
     "SegmentationResults",
+    "check_simple_layout",
     "decode_nocs_depth",
     "find_nocs_frames",
     "find_segmentation_results",
@@ -50,6 +62,16 @@ CAMERA_NO_DEPTH = 32001  # value of the CAMERA 3-channel depth encoding that mea
 NOCS_BACKGROUND = 255  # background value of NOCS _mask.png
 _COLOR_EXTS = (".png", ".jpg", ".jpeg")
 _LABEL_KEYS = ("instance_ids", "class_ids", "bboxes", "translations", "rotations", "scales", "sizes")
+DEFAULT_DEPTH_SCALE = 0.001  # simple layout: metres per uint16 depth unit when camera.json gives none
+
+# 32 megapixels: 2.6x the largest RGB-D colour stream (Azure Kinect, 4096x3072 = 12.6 MP; RealSense and
+# Orbbec colour streams are at most 8.3 MP, their depth streams 1 MP), while a decoded frame costs about
+# 67 bytes per pixel at peak here (an 8000x8000 PNG: 4.3 GB), so about 2.2 GB at the cap.
+MAX_IMAGE_PIXELS = 32 * 2**20
+IMAGE_BYTES_PER_PIXEL = 32  # the widest pixel OpenCV decodes (4 channels of float64): bounds a file's size
+IMAGE_METADATA_BYTES = 16 * 2**20  # room for colour profiles, EXIF and text chunks
+UNPARSED_IMAGE_MAX_BYTES = 64 * 2**20  # decode a file whose header is not read here only up to this size
+SMALL_FILE_MAX_BYTES = 16 * 2**20  # camera.json, labels, _meta.txt: kilobytes in practice
 
 
 class FrameError(ValueError):
@@ -103,12 +125,33 @@ class Frame:
 
 
 # --------------------------------------------------------------------------------- file decoding
-def _read_image(path: Path, what: str) -> np.ndarray:
-    """Decode an image file as stored (any depth / channel count); FrameError if missing or corrupt."""
+def _read_image(path: Path, what: str, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Decode an image file as stored (any depth / channel count); FrameError if missing, corrupt or too large.
+
+    The size is checked from the header before the file is read whole (see the module docstring).
+    """
     if not path.is_file():
         raise FrameError(f"{path}: missing {what} file")
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as handle:
+            file_bytes = os.fstat(handle.fileno()).st_size
+            size = _image_header_size(handle)
+            if size is None:
+                if file_bytes > UNPARSED_IMAGE_MAX_BYTES:
+                    raise FrameError(f"{path}: refused the {what} image: not a PNG, JPEG or TIFF header this reader "
+                                     f"can size, and {file_bytes} bytes is above the {UNPARSED_IMAGE_MAX_BYTES} it "
+                                     f"decodes unsized")
+            else:
+                width, height = size
+                if width * height > max_pixels:
+                    raise FrameError(f"{path}: refused the {what} image: {width}x{height} = {width * height} pixels "
+                                     f"is above the cap of {max_pixels} (max_pixels)")
+                most = width * height * IMAGE_BYTES_PER_PIXEL + IMAGE_METADATA_BYTES
+                if file_bytes > most:
+                    raise FrameError(f"{path}: refused the {what} image: {file_bytes} bytes is more than a "
+                                     f"{width}x{height} image can take ({most})")
+            handle.seek(0)
+            data = handle.read()
     except OSError as exc:
         raise FrameError(f"{path}: cannot read the {what} file ({exc})") from exc
     image = None
@@ -120,6 +163,90 @@ def _read_image(path: Path, what: str) -> np.ndarray:
     if image is None:
         raise FrameError(f"{path}: cannot decode the {what} image (empty, corrupt or not an image file)")
     return image
+
+
+def _image_header_size(handle: Any) -> tuple[int, int] | None:
+    """(width, height) from a PNG, JPEG or TIFF header, read from ``handle`` (a binary file at its start);
+    None when the file is none of these or its header does not say (it is then not decoded unless small)."""
+    head = handle.read(32)
+    if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
+        width, height = struct.unpack(">II", head[16:24])
+        return (width, height) if width and height else None
+    if head.startswith(b"\xff\xd8"):
+        return _jpeg_size(handle)
+    if head[:4] in (b"II*\x00", b"MM\x00*"):
+        return _tiff_size(handle, "<" if head[:2] == b"II" else ">")
+    return None
+
+
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...): C0-CF except DHT, JPG, DAC.
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_JPEG_NO_LENGTH = set(range(0xD0, 0xD9)) | {0x01}  # RSTn, SOI, TEM: markers without a segment
+
+
+_JPEG_MAX_SEGMENTS = 4096  # more before the frame header is no camera's JPEG: left unsized
+
+
+def _jpeg_size(handle: Any) -> tuple[int, int] | None:
+    """Walk the JPEG segments (seeking over their contents) to the first SOF: its height and width."""
+    handle.seek(2)
+    for _ in range(_JPEG_MAX_SEGMENTS):
+        byte = handle.read(1)
+        if byte != b"\xff":
+            return None
+        marker = b"\xff"
+        while marker == b"\xff":  # fill bytes
+            marker = handle.read(1)
+        if not marker:
+            return None
+        code = marker[0]
+        if code in _JPEG_NO_LENGTH:
+            continue
+        if code in (0xD9, 0xDA):  # end of image, or a scan before any frame header
+            return None
+        length_bytes = handle.read(2)
+        if len(length_bytes) != 2:
+            return None
+        length = struct.unpack(">H", length_bytes)[0]
+        if code in _JPEG_SOF:
+            frame = handle.read(5)
+            if len(frame) != 5:
+                return None
+            height, width = struct.unpack(">HH", frame[1:5])
+            return (width, height) if width and height else None  # height 0: set later by DNL
+        if length < 2:
+            return None
+        handle.seek(length - 2, os.SEEK_CUR)
+    return None
+
+
+_TIFF_WIDTH, _TIFF_HEIGHT = 256, 257
+_TIFF_SHORT, _TIFF_LONG = 3, 4
+
+
+def _tiff_size(handle: Any, order: str) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength of the first IFD of a classic TIFF (the page OpenCV decodes)."""
+    handle.seek(4)
+    offset_bytes = handle.read(4)
+    if len(offset_bytes) != 4:
+        return None
+    handle.seek(struct.unpack(order + "I", offset_bytes)[0])
+    count_bytes = handle.read(2)
+    if len(count_bytes) != 2:
+        return None
+    found = {}
+    for _ in range(struct.unpack(order + "H", count_bytes)[0]):
+        entry = handle.read(12)
+        if len(entry) != 12:
+            return None
+        tag, kind = struct.unpack(order + "HH", entry[:4])
+        if tag in (_TIFF_WIDTH, _TIFF_HEIGHT) and kind == _TIFF_SHORT:
+            found[tag] = struct.unpack(order + "H", entry[8:10])[0]
+        elif tag in (_TIFF_WIDTH, _TIFF_HEIGHT) and kind == _TIFF_LONG:
+            found[tag] = struct.unpack(order + "I", entry[8:12])[0]
+    if found.get(_TIFF_WIDTH) and found.get(_TIFF_HEIGHT):
+        return found[_TIFF_WIDTH], found[_TIFF_HEIGHT]
+    return None
 
 
 def _to_rgb(image: np.ndarray, path: Path) -> np.ndarray:
@@ -179,11 +306,17 @@ def _load_pickle(path: Path, what: str) -> Any:
     if not path.is_file():
         raise FrameError(f"{path}: missing {what} file")
     try:
-        with open(path, "rb") as handle:
-            # latin1 lets Python 2 pickles of NumPy arrays load (the NOCS tools date from then).
-            return pickle.load(handle, encoding="latin1")
-    except Exception as exc:  # pickle raises many types for corrupt input
-        raise FrameError(f"{path}: cannot unpickle the {what} ({type(exc).__name__}: {exc})") from exc
+        return load_data_pickle(path, what)
+    except DataPickleError as exc:
+        raise FrameError(str(exc)) from None
+
+
+def _read_small_text(path: Path, what: str) -> str:
+    """A small text file (JSON, _meta.txt) read whole; FrameError above :data:`SMALL_FILE_MAX_BYTES`."""
+    size = path.stat().st_size
+    if size > SMALL_FILE_MAX_BYTES:
+        raise FrameError(f"{path}: the {what} has {size} bytes, above the {SMALL_FILE_MAX_BYTES} one may have")
+    return path.read_text()
 
 
 def _category_name(class_id: int, categories: Sequence[str], path: Path) -> str:
@@ -208,7 +341,7 @@ def _synth_intrinsics(root: Path, stem: str) -> Intrinsics | None:
         if not path.is_file():
             continue
         try:
-            splits = json.loads(path.read_text()).get("splits", {})
+            splits = json.loads(_read_small_text(path, "dataset description")).get("splits", {})
             if split not in splits and len(splits) == 1:
                 split = next(iter(splits))
             if split in splits:
@@ -229,10 +362,7 @@ def guess_nocs_intrinsics(root: str | os.PathLike, stem: str = "") -> Intrinsics
     root = Path(root)
     camera_file = root / "camera.json"
     if camera_file.is_file():
-        try:
-            return Intrinsics.from_mapping(json.loads(camera_file.read_text()))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise FrameError(f"{camera_file}: must be JSON with fx, fy, cx, cy ({exc})") from exc
+        return _read_camera_file(camera_file, need_intrinsics=True)[0]
     synth = _synth_intrinsics(root, stem)
     if synth is not None:
         return synth
@@ -299,7 +429,7 @@ def _instances_from_label(label: dict[str, Any], categories: Sequence[str]) -> l
 def _instances_from_meta(path: Path, instance_mask: np.ndarray, categories: Sequence[str]) -> list[Instance]:
     """``_meta.txt`` lines ``instance_id class_id ...``; class 0 (distractors) and ids absent from the mask skipped."""
     try:
-        lines = path.read_text().splitlines()
+        lines = _read_small_text(path, "meta file").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise FrameError(f"{path}: cannot read the meta file ({exc})") from exc
     instances = []
@@ -329,31 +459,17 @@ def _strip_data_prefix(image_path: str) -> str:
 
 
 def _peek_image_path(path: Path) -> str | None:
-    """Read ``image_path`` from a results pickle without building its (large) mask arrays.
+    """``image_path`` of a results pickle without building its (large) mask arrays; FrameError when a
+    global it names is refused or the file is damaged.
 
-    Walks the pickle opcodes until the string ``image_path`` has been followed by its value; None
-    when the pickle stores it in an unexpected way (the caller then loads the whole file).
+    None when the pickle stores it in an unexpected way or is not plainly a dict (the caller then
+    loads the whole file, which names the problem).
     """
-    string_ops = {"STRING", "BINSTRING", "SHORT_BINSTRING", "UNICODE", "BINUNICODE", "SHORT_BINUNICODE",
-                  "BINUNICODE8", "BINBYTES", "SHORT_BINBYTES"}
-    skip_ops = {"MEMOIZE", "BINPUT", "LONG_BINPUT", "PUT", "FRAME"}
     try:
-        with open(path, "rb") as handle:
-            key_seen = False
-            for opcode, arg, _ in pickletools.genops(handle):
-                if key_seen:
-                    if opcode.name in skip_ops:
-                        continue
-                    if opcode.name in string_ops:
-                        return arg.decode("latin1") if isinstance(arg, bytes) else str(arg)
-                    return None
-                if opcode.name in string_ops and arg in ("image_path", b"image_path"):
-                    key_seen = True
-                if opcode.name == "STOP":
-                    return None
-    except Exception:
-        return None
-    return None
+        scan = scan_data_pickle(path, "segmentation results", key="image_path")
+    except DataPickleError as exc:
+        raise FrameError(str(exc)) from None
+    return scan.value if scan.top == "dict" else None
 
 
 class SegmentationResults(dict):
@@ -436,9 +552,11 @@ def find_segmentation_results(
         image_path = _peek_image_path(path)
         if image_path is None:
             data = _load_pickle(path, "segmentation results")
-            if not isinstance(data, Mapping) or "image_path" not in data:
-                raise FrameError(f"{path}: segmentation results lack 'image_path'")
-            image_path = str(data["image_path"])
+            if not isinstance(data, Mapping):
+                raise FrameError(f"{path}: segmentation results must be a dict, got {type(data).__name__}")
+            if not isinstance(data.get("image_path"), str):
+                raise FrameError(f"{path}: segmentation results lack an 'image_path' string")
+            image_path = data["image_path"]
         stem = _strip_data_prefix(image_path)
         if dict.__contains__(results, stem):
             raise FrameError(f"{path}: image_path {image_path!r} also in {dict.__getitem__(results, stem)}")
@@ -517,6 +635,7 @@ def read_nocs_frame(
     segmentation: str | os.PathLike | Mapping[str, Any] | None = None,
     intrinsics: Intrinsics | None = None,
     categories: Sequence[str] = NOCS_CATEGORIES,
+    max_pixels: int = MAX_IMAGE_PIXELS,
 ) -> Frame:
     """Read one NOCS-layout frame.
 
@@ -532,9 +651,11 @@ def read_nocs_frame(
         segmentation: test-time segmentation of this frame, or None.
         intrinsics: the camera; None -> :func:`guess_nocs_intrinsics`.
         categories: category names by 0-indexed id (NOCS class_id = index + 1).
+        max_pixels: images with more pixels are refused from their header, before decoding.
 
     Raises:
-        FrameError: a file is missing, unreadable, of the wrong type or size, or names an unknown category.
+        FrameError: a file is missing, unreadable, of the wrong type or size, or names an unknown
+            category; a pickle is refused (it names a global that data never needs).
     """
     root = Path(root)
     stem = str(stem)
@@ -544,13 +665,13 @@ def read_nocs_frame(
     label_path = root / f"{stem}_label.pkl"
     meta_path = root / f"{stem}_meta.txt"
 
-    rgb = _to_rgb(_read_image(color_path, "colour"), color_path)
-    depth_m = _check_depth(decode_nocs_depth(_read_image(depth_path, "depth"), depth_path), depth_path)
+    rgb = _to_rgb(_read_image(color_path, "colour", max_pixels), color_path)
+    depth_m = _check_depth(decode_nocs_depth(_read_image(depth_path, "depth", max_pixels), depth_path), depth_path)
     parts = [(color_path, rgb), (depth_path, depth_m)]
 
     instance_mask = None
     if segmentation is None or mask_path.is_file():
-        raw_mask = _read_image(mask_path, "mask")
+        raw_mask = _read_image(mask_path, "mask", max_pixels)
         if raw_mask.ndim == 3:
             if raw_mask.shape[2] < 3:
                 raise FrameError(f"{mask_path}: mask must have 1, 3 or 4 channels, got shape {raw_mask.shape}")
@@ -589,7 +710,8 @@ def read_nocs_frame(
                  intrinsics=intrinsics, gt=gt, instance_masks=instance_masks)
 
 
-def read_nocs_coord(root: str | os.PathLike, stem: str) -> tuple[np.ndarray, np.ndarray] | None:
+def read_nocs_coord(root: str | os.PathLike, stem: str,
+                    max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np.ndarray, np.ndarray] | None:
     """``<stem>_coord.png`` decoded to NOCS coordinates, or None when the frame has no coord map.
 
     Decoding (original NOCS convention): ``c = bgr[:, :, (2, 1, 0)] / 255``, ``c_z = 1 - c_z``,
@@ -602,7 +724,7 @@ def read_nocs_coord(root: str | os.PathLike, stem: str) -> tuple[np.ndarray, np.
     path = Path(root) / f"{stem}_coord.png"
     if not path.is_file():
         return None
-    image = _read_image(path, "NOCS coord")
+    image = _read_image(path, "NOCS coord", max_pixels)
     if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
         raise FrameError(f"{path}: coord map must be 8-bit with 3 channels, got {image.shape} {image.dtype}")
     rgb = image[:, :, 2::-1].astype(np.float32) / np.float32(255.0)
@@ -624,9 +746,83 @@ def find_simple_frames(root: str | os.PathLike) -> list[str]:
 
 def _read_json(path: Path, what: str) -> Any:
     try:
-        return json.loads(path.read_text())
+        return json.loads(_read_small_text(path, what))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FrameError(f"{path}: cannot read the {what} as JSON ({exc})") from exc
+
+
+def _finite_number(value: Any) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # a JSON integer beyond float range
+        return False
+
+
+def _read_camera_file(path: Path, need_intrinsics: bool) -> tuple[Intrinsics | None, float]:
+    """(intrinsics or None when not needed, depth_scale) of a ``camera.json``; FrameError naming the field.
+
+    fx, fy must be positive finite JSON numbers, cx, cy finite ones, depth_scale (optional, default
+    :data:`DEFAULT_DEPTH_SCALE`) positive and finite.
+    """
+    camera = _read_json(path, "camera file")
+    if not isinstance(camera, Mapping):
+        raise FrameError(f"{path}: must be a JSON object with fx, fy, cx, cy, depth_scale")
+    depth_scale = camera.get("depth_scale", DEFAULT_DEPTH_SCALE)
+    if not _finite_number(depth_scale) or depth_scale <= 0:
+        raise FrameError(f"{path}: depth_scale must be a positive finite number, got {depth_scale!r}")
+    if not need_intrinsics:
+        return None, float(depth_scale)
+    for key in ("fx", "fy", "cx", "cy"):
+        if key not in camera:
+            raise FrameError(f"{path}: lacks {key} (needs numeric fx, fy, cx, cy)")
+        if not _finite_number(camera[key]):
+            raise FrameError(f"{path}: {key} must be a finite number, got {camera[key]!r}")
+        if key in ("fx", "fy") and camera[key] <= 0:
+            raise FrameError(f"{path}: {key} must be positive, got {camera[key]!r}")
+    return Intrinsics.from_mapping(camera), float(depth_scale)
+
+
+def _read_labels_file(path: Path, categories: Sequence[str]) -> dict[int, str]:
+    """``{"instance id": "category"}`` -> {id: name}; FrameError for another shape, an id that is no
+    integer or a name that is no string. An unknown name is kept as written: the caller reports that
+    one object and goes on with the frame's other objects."""
+    raw = _read_json(path, "labels")
+    if not isinstance(raw, Mapping):
+        raise FrameError(f"{path}: labels must be a JSON object {{\"instance id\": \"category\"}}")
+    known = {c.lower(): c for c in categories}
+    labels: dict[int, str] = {}
+    for key, value in raw.items():
+        try:
+            instance_id = int(key)
+        except (TypeError, ValueError):
+            raise FrameError(f"{path}: instance id {key!r} is not an integer") from None
+        if not isinstance(value, str):
+            raise FrameError(f"{path}: the category of instance {key!r} must be a string, got {value!r}")
+        labels[instance_id] = known.get(value.strip().lower(), value.strip())
+    return labels
+
+
+def check_simple_layout(root: str | os.PathLike, intrinsics: Intrinsics | None = None,
+                        categories: Sequence[str] = NOCS_CATEGORIES) -> None:
+    """Validate the files of the simple layout that apply to every frame, once, before any frame is read.
+
+    ``camera.json`` (required unless ``intrinsics`` is given; then only its depth_scale is used) and
+    ``labels.json`` when present, under the rules of :func:`read_simple_frame`.
+
+    Raises:
+        FrameError: naming the file and the reason.
+    """
+    root = Path(root)
+    camera_path = root / "camera.json"
+    if camera_path.is_file():
+        _read_camera_file(camera_path, need_intrinsics=intrinsics is None)
+    elif intrinsics is None:
+        raise FrameError(f"{camera_path}: missing camera file (fx, fy, cx, cy, depth_scale)")
+    labels_path = root / "labels.json"
+    if labels_path.is_file():
+        _read_labels_file(labels_path, categories)
 
 
 def _first_existing(folder: Path, name: str, exts: Iterable[str], what: str) -> Path:
@@ -642,6 +838,7 @@ def read_simple_frame(
     name: str,
     intrinsics: Intrinsics | None = None,
     categories: Sequence[str] = NOCS_CATEGORIES,
+    max_pixels: int = MAX_IMAGE_PIXELS,
 ) -> Frame:
     """Read one frame of the simple layout (``color/``, ``depth/``, ``masks/``, ``camera.json``).
 
@@ -656,30 +853,24 @@ def read_simple_frame(
         name: frame name (file stem).
         intrinsics: overrides the fx, fy, cx, cy of camera.json (which may then be absent).
         categories: the category names labels may use.
+        max_pixels: images with more pixels are refused from their header, before decoding.
+
+    camera.json and labels files are checked as :func:`check_simple_layout` describes.
     """
     root = Path(root)
     camera_path = root / "camera.json"
-    depth_scale = 0.001
+    depth_scale = DEFAULT_DEPTH_SCALE
     if camera_path.is_file():
-        camera = _read_json(camera_path, "camera file")
-        if not isinstance(camera, Mapping):
-            raise FrameError(f"{camera_path}: must be a JSON object with fx, fy, cx, cy, depth_scale")
-        try:
-            depth_scale = float(camera.get("depth_scale", depth_scale))
-            if intrinsics is None:
-                intrinsics = Intrinsics.from_mapping(camera)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise FrameError(f"{camera_path}: needs numeric fx, fy, cx, cy ({exc!r})") from exc
-        if not depth_scale > 0:
-            raise FrameError(f"{camera_path}: depth_scale must be positive, got {depth_scale}")
+        camera_intrinsics, depth_scale = _read_camera_file(camera_path, need_intrinsics=intrinsics is None)
+        intrinsics = intrinsics or camera_intrinsics
     elif intrinsics is None:
         raise FrameError(f"{camera_path}: missing camera file (fx, fy, cx, cy, depth_scale)")
 
     color_path = _first_existing(root / "color", name, _COLOR_EXTS, "colour")
-    rgb = _to_rgb(_read_image(color_path, "colour"), color_path)
+    rgb = _to_rgb(_read_image(color_path, "colour", max_pixels), color_path)
 
     depth_path = _first_existing(root / "depth", name, (".png", ".tiff", ".tif"), "depth")
-    raw_depth = _read_image(depth_path, "depth")
+    raw_depth = _read_image(depth_path, "depth", max_pixels)
     if raw_depth.ndim == 2 and raw_depth.dtype == np.uint16:
         depth_m = raw_depth.astype(np.float32) * np.float32(depth_scale)
     elif raw_depth.ndim == 2 and raw_depth.dtype == np.float32 and depth_path.suffix.lower() != ".png":
@@ -690,7 +881,7 @@ def read_simple_frame(
     depth_m = _check_depth(depth_m, depth_path)
 
     mask_path = _first_existing(root / "masks", name, (".png",), "mask")
-    raw_mask = _read_image(mask_path, "mask")
+    raw_mask = _read_image(mask_path, "mask", max_pixels)
     if raw_mask.ndim == 3:
         if not all(np.array_equal(raw_mask[:, :, 0], raw_mask[:, :, c]) for c in range(1, raw_mask.shape[2])):
             raise FrameError(f"{mask_path}: mask must be single-channel instance ids (got {raw_mask.shape[2]} "
@@ -706,19 +897,7 @@ def read_simple_frame(
         label_path = root / "labels.json"
     if not label_path.is_file():
         raise FrameError(f"{root / 'labels' / (name + '.json')}: missing labels (need it or {root / 'labels.json'})")
-    raw_labels = _read_json(label_path, "labels")
-    if not isinstance(raw_labels, Mapping):
-        raise FrameError(f"{label_path}: labels must be a JSON object {{\"instance id\": \"category\"}}")
-    known = {c.lower(): c for c in categories}
-    labels: dict[int, str] = {}
-    for key, value in raw_labels.items():
-        try:
-            instance_id = int(key)
-        except (TypeError, ValueError):
-            raise FrameError(f"{label_path}: instance id {key!r} is not an integer") from None
-        # An unknown name is kept as written: the caller reports that one object and goes on
-        # with the frame's other objects.
-        labels[instance_id] = known.get(str(value).strip().lower(), str(value).strip())
+    labels = _read_labels_file(label_path, categories)
 
     warnings = []
     instances = []

@@ -27,6 +27,11 @@ offset (the NOCS convention), and the rays are cast through exactly those points
 
 Everything is a pure function of ``(seed, split, scene index)``: the same command writes
 byte-identical files.
+
+Output folder (:func:`check_output_dir`): mempose-synth never overwrites a file it did not write.
+``--out`` must be new, empty, or a dataset of its own (a ``dataset.json`` with ``"generator":
+"mempose-synth"``); a split that dataset already holds is replaced only with ``--overwrite``, and
+then only its own files (those of the frames in ``<split>_list.txt``) are replaced or removed.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import json
 import math
 import os
 import pickle
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -70,6 +76,8 @@ __all__ = [
     "sample_view",
     "SceneRenderer",
     "write_frame",
+    "SynthUsageError",
+    "check_output_dir",
     "generate",
     "main",
 ]
@@ -730,6 +738,10 @@ def encode_coord(coord: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return rgb[..., ::-1].copy()
 
 
+#: The files :func:`write_frame` writes per frame (``<stem><suffix>``).
+FRAME_SUFFIXES = ("_color.png", "_depth.png", "_mask.png", "_coord.png", "_meta.txt", "_label.pkl")
+
+
 def write_frame(stem: "str | os.PathLike", frame: Frame) -> None:
     """Write ``<stem>_color.png``, ``_depth.png``, ``_mask.png``, ``_coord.png``, ``_meta.txt``,
     ``_label.pkl`` in the formats of docs/data_formats.md."""
@@ -782,13 +794,91 @@ def render_scene_frames(
         yield renderer.render(best[1], intrinsics, sensor_rng, noise=noise, hits=best[2])
 
 
+class SynthUsageError(ValueError):
+    """Bad arguments or an output folder mempose-synth must not write into (exit status 2)."""
+
+
 def _load_dataset_json(path: Path) -> dict:
+    """The ``dataset.json`` of a mempose-synth dataset, or {} when the file is absent."""
+    if not path.exists():
+        return {}
     try:
         with open(path) as f:
             data = json.load(f)
-        return data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
-        return {}
+    except (OSError, ValueError) as exc:
+        raise SynthUsageError(f"--out {path.parent}: cannot read its dataset.json ({exc})") from None
+    if not isinstance(data, dict) or data.get("generator") != "mempose-synth" or not isinstance(
+            data.get("splits", {}), dict):
+        raise SynthUsageError(f"--out {path.parent}: its dataset.json was not written by mempose-synth; "
+                              f"choose an empty or new folder")
+    return data
+
+
+def _scene_stems(split: str, frames: int, frames_per_scene: int) -> List[List[str]]:
+    """The frame stems a run writes, scene by scene: ``<split>/scene_<k>/<i:04d>`` (k from 1)."""
+    scenes = []
+    for scene_index in range(1, math.ceil(frames / frames_per_scene) + 1):
+        count = min(frames_per_scene, frames - (scene_index - 1) * frames_per_scene)
+        scenes.append([f"{split}/scene_{scene_index}/{i:04d}" for i in range(count)])
+    return scenes
+
+
+def _own_stems(out: Path, split: str) -> List[str]:
+    """The stems of ``<split>_list.txt`` that have the shape mempose-synth writes (nothing else is its own)."""
+    list_file = out / f"{split}_list.txt"
+    if not list_file.is_file():
+        return []
+    pattern = re.compile(rf"{re.escape(split)}/scene_[0-9]+/[0-9]{{4}}")
+    return [line for line in list_file.read_text().splitlines() if pattern.fullmatch(line)]
+
+
+def check_output_dir(out: "str | os.PathLike", split: str, frames: int, frames_per_scene: int,
+                     overwrite: bool = False) -> List[str]:
+    """Refuse an output folder that would make mempose-synth overwrite files it did not write.
+
+    Returns:
+        The frame stems of an earlier run of this split that the new run does not rewrite (its own,
+        removed by :func:`generate` with ``overwrite``).
+
+    Raises:
+        SynthUsageError: ``out`` is a file; a non-empty folder without mempose-synth's dataset.json;
+            an existing split without ``overwrite``; or a file this run would write that is not one
+            of the earlier run's.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SynthUsageError(f"--out {out}: exists and is not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        return []
+    if not (out / "dataset.json").is_file():
+        raise SynthUsageError(f"--out {out}: not empty and not a mempose-synth dataset (no dataset.json of its "
+                              f"own); choose an empty or new folder")
+    dataset = _load_dataset_json(out / "dataset.json")
+    split_exists = split in dataset.get("splits", {}) or (out / split).exists() or (out / f"{split}_list.txt").exists()
+    if split_exists and not overwrite:
+        raise SynthUsageError(f"--out {out}: already holds a '{split}' split; pass --overwrite to replace it")
+    own = set(_own_stems(out, split))
+    new = [stem for scene in _scene_stems(split, frames, frames_per_scene) for stem in scene]
+    for stem in new:
+        for suffix in FRAME_SUFFIXES:
+            target = out / (stem + suffix)
+            if (target.exists() or target.is_symlink()) and stem not in own:
+                raise SynthUsageError(f"--out {out}: {target} exists and is not a file of this dataset's "
+                                      f"{split}_list.txt; mempose-synth does not overwrite it")
+    return sorted(own - set(new))
+
+
+def _remove_frames(out: Path, stems: Sequence[str]) -> None:
+    """Delete the files of earlier frames of this dataset (and their scene folders once empty)."""
+    for stem in stems:
+        for suffix in FRAME_SUFFIXES:
+            target = out / (stem + suffix)
+            if target.is_file() and not target.is_symlink():
+                target.unlink()
+        try:
+            (out / stem).parent.rmdir()
+        except OSError:  # not empty: other frames or files of the user's
+            pass
 
 
 def generate(
@@ -802,32 +892,39 @@ def generate(
     noise: bool = True,
     mug_origin: str = "body",
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Write ``frames`` frames of ``split`` under ``out_dir`` (NOCS layout); returns a summary.
 
     Layout: ``<out>/<split>/scene_<k>/<i:04d>_*`` (k from 1), ``<out>/<split>_list.txt`` (stems
     relative to ``out``) and ``<out>/dataset.json`` (per split: seed, camera, counts, instances).
+    ``out_dir`` is checked first by :func:`check_output_dir` (``overwrite``: replace an existing
+    split of this dataset, removing its frames that the new run does not rewrite).
+
+    Raises:
+        SynthUsageError: bad arguments or output folder, before anything is written.
     """
     if split not in SPLIT_CODES:
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        raise SynthUsageError(f"split must be 'train' or 'test', got {split!r}")
     if frames < 1 or frames_per_scene < 1 or instances_per_category < 1:
-        raise ValueError("frames, frames_per_scene and instances_per_category must be >= 1")
+        raise SynthUsageError("frames, frames_per_scene and instances_per_category must be >= 1")
+    stale = check_output_dir(out_dir, split, frames, frames_per_scene, overwrite)
     from tqdm import tqdm
 
     out = Path(out_dir)
+    _remove_frames(out, stale)
     intrinsics = Intrinsics.named(camera)
     start = time.perf_counter()
     stems: List[str] = []
     objects_per_category = {c: 0 for c in CATEGORIES}
     used_instances = {c: set() for c in CATEGORIES}
-    num_scenes = math.ceil(frames / frames_per_scene)
+    scene_stems = _scene_stems(split, frames, frames_per_scene)
+    num_scenes = len(scene_stems)
     bar = tqdm(total=frames, unit="frame", desc=f"mempose-synth {split}", disable=not progress, file=sys.stderr)
-    for scene_index in range(1, num_scenes + 1):
+    for scene_index, planned in enumerate(scene_stems, start=1):
         rng = scene_rng(seed, split, scene_index)
         scene = compose_scene(rng, split, instances_per_category, mug_origin)
-        count = min(frames_per_scene, frames - len(stems))
-        for frame_index, frame in enumerate(render_scene_frames(scene, rng, count, intrinsics, noise=noise)):
-            stem = f"{split}/scene_{scene_index}/{frame_index:04d}"
+        for stem, frame in zip(planned, render_scene_frames(scene, rng, len(planned), intrinsics, noise=noise)):
             write_frame(out / stem, frame)
             stems.append(stem)
             for class_id, name in zip(frame.labels["class_ids"], frame.labels["model_list"]):
@@ -887,24 +984,31 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="mug frame: body axis (DPDN/SPD labels, default) or tight box (original NOCS)")
     parser.add_argument("--no-noise", action="store_true", help="no depth noise, holes or image noise")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a split this dataset already holds (only files mempose-synth wrote)")
     return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Console entry point ``mempose-synth``."""
     args = _build_parser().parse_args(argv)
-    summary = generate(
-        args.out,
-        args.frames,
-        seed=args.seed,
-        split=args.split,
-        camera=args.camera,
-        frames_per_scene=args.frames_per_scene,
-        instances_per_category=args.instances_per_category,
-        noise=not args.no_noise,
-        mug_origin=args.mug_origin,
-        progress=not args.no_progress,
-    )
+    try:
+        summary = generate(
+            args.out,
+            args.frames,
+            seed=args.seed,
+            split=args.split,
+            camera=args.camera,
+            frames_per_scene=args.frames_per_scene,
+            instances_per_category=args.instances_per_category,
+            noise=not args.no_noise,
+            mug_origin=args.mug_origin,
+            progress=not args.no_progress,
+            overwrite=args.overwrite,
+        )
+    except SynthUsageError as exc:
+        print(f"mempose-synth: {exc}", file=sys.stderr)
+        return 2
     per_category = ", ".join(f"{c} {n}" for c, n in summary["objects_per_category"].items())
     print(
         f"mempose-synth: wrote {summary['frames']} frames ({summary['scenes']} scenes) of '{args.split}' to {args.out}\n"

@@ -1,14 +1,17 @@
-"""``mempose-eval RESULTS [--json OUT] [--iou {original,corrected}] [--skip-bad]``.
+"""``mempose-eval RESULTS [--json OUT [--overwrite]] [--iou {original,corrected}] [--skip-bad]``.
 
 RESULTS is a directory searched recursively for ``*.pkl`` (sorted), or one pickle holding a
 per-image result dict or a list of them (NOCS result format, ``docs/data_formats.md``). Prints a
 markdown table (rows: mean, then each class; columns IoU25, IoU50, IoU75, 5°2cm, 5°5cm, 10°2cm,
 10°5cm, in percent) with the counts of images and instances. ``--json OUT`` writes
 ``{"mean": {...}, "per_class": {"bottle": {...}, ...}}`` with the keys ``IoU25 ... 10deg5cm`` in
-percent (NaN as null).
+percent (NaN as null), atomically; an existing OUT is replaced only with ``--overwrite``.
 
-Exit status: 0 evaluated, 2 usage error or bad input (unreadable / corrupt pickle, missing key,
-empty directory). Pickles execute code when loaded: evaluate only files you trust.
+Pickles are loaded with :func:`mempose.safe_pickle.load_data_pickle`: one that names anything but
+containers, numbers, strings and NumPy arrays (``os.system`` ...) is refused, never run.
+
+Exit status: 0 evaluated, 2 usage error or bad input (unreadable / corrupt / refused pickle, missing
+key, empty directory, an existing ``--json`` file without ``--overwrite``), one line on stderr.
 """
 
 from __future__ import annotations
@@ -16,13 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import pickle
 import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from mempose.atomic import atomic_write_bytes
 from mempose.eval.iou import IOU_VARIANTS
 from mempose.eval.metrics import TABLE_COLUMNS, ResultFormatError, evaluate, validate_result
+from mempose.safe_pickle import DataPickleError, load_data_pickle
 
 __all__ = ["build_parser", "format_table", "load_results", "main", "table_to_json"]
 
@@ -32,17 +36,10 @@ _HEADERS = {"IoU25": "IoU25", "IoU50": "IoU50", "IoU75": "IoU75", "5deg2cm": "5�
 
 def _read_pickle(path: Path) -> Any:
     try:
-        with open(path, "rb") as handle:
-            return pickle.load(handle)
-    except UnicodeDecodeError:
-        # Python 2 pickles of NumPy arrays (original NOCS tooling) need latin1 for their bytes.
-        try:
-            with open(path, "rb") as handle:
-                return pickle.load(handle, encoding="latin1")
-        except Exception as exc:
-            raise ResultFormatError(f"{path}: cannot read pickle ({type(exc).__name__}: {exc})") from None
-    except Exception as exc:  # truncated, not a pickle, missing class, permissions ...
-        raise ResultFormatError(f"{path}: cannot read pickle ({type(exc).__name__}: {exc})") from None
+        return load_data_pickle(path, "results")
+    except DataPickleError as exc:
+        message = str(exc) if exc.refused else f"{path}: cannot read pickle ({exc.reason})"
+        raise ResultFormatError(message) from None
 
 
 def _dicts_in(path: Path, payload: Any) -> list[tuple[str, Any]]:
@@ -142,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("results", help="directory searched recursively for *.pkl, or one result pickle")
     parser.add_argument("--json", dest="json_out", default=None, metavar="OUT",
                         help="also write the table (percent, NaN as null) to this JSON file")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     parser.add_argument("--iou", choices=IOU_VARIANTS, default="original",
                         help="3D IoU: 'original' = the reference per-corner IoU of published tables "
                              "(default); 'corrected' = camera-frame axis-aligned IoU (CATRE). "
@@ -151,9 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_json_out(out: Path, overwrite: bool) -> None:
+    """Usage errors of ``--json OUT``, found before any result is read."""
+    if out.is_dir():
+        raise ResultFormatError(f"--json {out}: is a directory")
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise ResultFormatError(f"--json {out}: exists; pass --overwrite to replace it")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.json_out is not None:
+            _check_json_out(Path(args.json_out), args.overwrite)
         results, sources = load_results(args.results, skip_bad=args.skip_bad)
         evaluation = evaluate(results, iou=args.iou, sources=sources)
     except ResultFormatError as exc:
@@ -170,8 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json_out is not None:
         out = Path(args.json_out)
         try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(table_to_json(evaluation["table"]), indent=2, allow_nan=False) + "\n")
+            text = json.dumps(table_to_json(evaluation["table"]), indent=2, allow_nan=False) + "\n"
+            atomic_write_bytes(out, text.encode())
         except OSError as exc:
             print(f"mempose-eval: error: cannot write {out}: {exc}", file=sys.stderr)
             return 2

@@ -46,6 +46,7 @@ import hashlib
 import json
 import math
 import os
+import zipfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
@@ -58,12 +59,14 @@ __all__ = [
     "GUMBEL_EPS",
     "MEMORY_MODES",
     "MEMORY_STRATEGIES",
+    "MAX_BANK_ELEMENTS",
     "MemoryBank",
     "MemoryBankError",
     "bank_checksum",
     "choose_update_slot",
     "cosine_to_rows",
     "gumbel_from_uniform",
+    "read_bank_archive",
 ]
 
 MEMORY_STRATEGIES: Tuple[str, ...] = ("merge", "merge_gumbel", "merge_topk", "fifo")
@@ -452,7 +455,9 @@ class MemoryBank:
     ) -> "MemoryBank":
         """Read a bank written by :meth:`save`, verifying everything; failures raise MemoryBankError.
 
-        Checks: the file exists and is an npz archive that reads back whole; the format version;
+        Checks: the file exists and is an npz archive that reads back whole, each member's dtype,
+        shape and size checked from its ``.npy`` header before it is read (:data:`MAX_BANK_ELEMENTS`,
+        ``expected_shape``), so a small archive that claims a huge array costs nothing; the format version;
         the arrays' dtypes and shapes against the metadata; the sha256 checksum; fill in [0, L]
         and fifo_ptr in [0, L); ``expected_shape`` (K, L, D) and ``expected_categories`` (names in
         index order) when given, typically from the export manifest.
@@ -462,7 +467,7 @@ class MemoryBank:
             raise MemoryBankError("missing file", source)
         if not source.is_file():
             raise MemoryBankError("not a regular file", source)
-        arrays = _read_npz(source)
+        arrays = read_bank_archive(source, expected_shape)
 
         try:
             meta = json.loads(str(arrays["metadata"][()]))
@@ -518,22 +523,92 @@ class MemoryBank:
             raise MemoryBankError(f"invalid contents: {err}", source) from err
 
 
-def _read_npz(source: Path) -> Dict[str, np.ndarray]:
-    """All arrays of a bank archive, fully read; any failure becomes a MemoryBankError."""
+# Bounds checked from each member's .npy header before anything is read: 2**24 float32 elements (64 MiB)
+# is 110x the largest preset's bank (vits14: 6 x 96 x 256); the metadata JSON is a few hundred bytes.
+MAX_BANK_ELEMENTS = 2**24
+MAX_METADATA_BYTES = 2**20
+_MEMBERS = ("bank", "fill", "fifo_ptr", "metadata")
+
+
+def _member_header(archive: zipfile.ZipFile, key: str, source: Path) -> Tuple[np.dtype, Tuple[int, ...], bool]:
+    """dtype, shape, fortran order of ``<key>.npy`` from its header; its stored size must match them."""
+    info = archive.getinfo(f"{key}.npy")
+    with archive.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(member)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
+        else:
+            raise MemoryBankError(f"member {key}.npy has .npy format version {version}, not 1.0 or 2.0", source)
+        header_bytes = member.tell()
+    if dtype.hasobject:
+        raise MemoryBankError(f"member {key}.npy holds Python objects", source)
+    implied = header_bytes + math.prod(shape) * dtype.itemsize
+    if info.file_size != implied:
+        raise MemoryBankError(f"member {key}.npy is {info.file_size} bytes uncompressed but its header "
+                              f"({dtype} {shape}) implies {implied}", source)
+    return dtype, shape, fortran
+
+
+def _check_member_headers(archive: zipfile.ZipFile, source: Path,
+                          expected_shape: Optional[Tuple[int, int, int]]) -> None:
+    """Dtypes and shapes of the bank archive's members, from their headers, before any data is read."""
+    headers = {key: _member_header(archive, key, source) for key in _MEMBERS}
+    for name, dtype, ndim in (("bank", np.float32, 3), ("fill", np.int64, 1), ("fifo_ptr", np.int64, 1)):
+        found, shape, _ = headers[name]
+        if found != dtype or len(shape) != ndim:
+            raise MemoryBankError(f"{name} is {found} {shape}, expected {np.dtype(dtype)} with {ndim} dimensions",
+                                  source)
+    shape = headers["bank"][1]
+    if expected_shape is not None and shape != tuple(int(s) for s in expected_shape):
+        raise MemoryBankError(f"bank {shape} does not match the manifest's {tuple(expected_shape)}", source)
+    if math.prod(shape) > MAX_BANK_ELEMENTS:
+        raise MemoryBankError(f"bank {shape} has {math.prod(shape)} elements, above the {MAX_BANK_ELEMENTS} a "
+                              f"memory bank may have", source)
+    if headers["fill"][1] != shape[:1] or headers["fifo_ptr"][1] != shape[:1]:
+        raise MemoryBankError(f"fill {headers['fill'][1]} and fifo_ptr {headers['fifo_ptr'][1]} must both be "
+                              f"({shape[0]},)", source)
+    meta_dtype, meta_shape, _ = headers["metadata"]
+    meta_bytes = math.prod(meta_shape) * meta_dtype.itemsize
+    if meta_dtype.kind != "U" or meta_shape != () or meta_bytes > MAX_METADATA_BYTES:
+        raise MemoryBankError(f"metadata is {meta_dtype} {meta_shape} ({meta_bytes} bytes), expected one string "
+                              f"of at most {MAX_METADATA_BYTES} bytes", source)
+
+
+def read_bank_archive(path: PathLike, expected_shape: Optional[Tuple[int, int, int]] = None) -> Dict[str, np.ndarray]:
+    """bank, fill, fifo_ptr and metadata of an archive :meth:`MemoryBank.save` wrote, each read only after
+    its ``.npy`` header passed the checks (dtype, shape, :data:`MAX_BANK_ELEMENTS`, ``expected_shape``,
+    :data:`MAX_METADATA_BYTES`, stored size): memory is bounded by those whatever the archive claims.
+    The contents (checksum, ranges) are :meth:`MemoryBank.load`'s to check. Any failure raises
+    MemoryBankError."""
+    source = Path(path)
+    if not zipfile.is_zipfile(source):
+        with open(source, "rb") as handle:
+            single = handle.read(len(np.lib.format.MAGIC_PREFIX)) == np.lib.format.MAGIC_PREFIX
+        raise MemoryBankError("not an npz archive (a single .npy array?)" if single else
+                              "not a readable npz archive (truncated or corrupt?): not a zip file", source)
     try:
-        archive = np.load(source, allow_pickle=False)
-    except Exception as err:  # corrupt files raise many kinds (BadZipFile, ValueError, EOFError ...)
+        archive = zipfile.ZipFile(source)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
         raise MemoryBankError(f"not a readable npz archive (truncated or corrupt?): {type(err).__name__}: {err}",
                               source) from err
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise MemoryBankError("not an npz archive (a single .npy array?)", source)
     with archive:
-        for key in ("bank", "fill", "fifo_ptr", "metadata"):
-            if key not in archive.files:
-                raise MemoryBankError(f"not a memory bank archive: no array {key!r} (has {archive.files})", source)
+        names = archive.namelist()
+        for key in _MEMBERS:
+            if f"{key}.npy" not in names:
+                raise MemoryBankError(f"not a memory bank archive: no array {key!r} "
+                                      f"(has {[n[:-4] for n in names if n.endswith('.npy')]})", source)
         try:
-            # Read everything now: a damaged member only shows up (CRC, short read) when read.
-            return {key: archive[key] for key in ("bank", "fill", "fifo_ptr", "metadata")}
-        except Exception as err:
+            _check_member_headers(archive, source, expected_shape)
+            arrays = {}
+            for key in _MEMBERS:
+                with archive.open(f"{key}.npy") as member:
+                    # A damaged member only shows up (CRC, short read) when read.
+                    arrays[key] = np.lib.format.read_array(member, allow_pickle=False)
+            return arrays
+        except MemoryBankError:
+            raise
+        except Exception as err:  # zip and .npy damage raise many kinds (BadZipFile, ValueError, EOFError ...)
             raise MemoryBankError(f"corrupt npz archive (truncated or damaged?): {type(err).__name__}: {err}",
                                   source) from err
