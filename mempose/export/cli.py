@@ -1,4 +1,5 @@
-"""``mempose-export ckpt.pt [-o DIR] [--overwrite] [--opset N] [--no-verify] [--int8 [--int8-force] [--int8-objects K]]``.
+"""``mempose-export ckpt.pt [-o DIR] [--overwrite] [--opset N] [--no-verify]``
+``[--int8 [--int8-force] [--int8-objects K]]``.
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
 says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),

@@ -400,7 +400,8 @@ def check_output_dir(checkpoint: Path, target: Path, overwrite: bool) -> Path:
                 if len(foreign) > FOREIGN_NAMES_SHOWN:
                     break
     if foreign:
-        shown = ", ".join(sorted(foreign)[:FOREIGN_NAMES_SHOWN]) + (", ..." if len(foreign) > FOREIGN_NAMES_SHOWN else "")
+        more = ", ..." if len(foreign) > FOREIGN_NAMES_SHOWN else ""
+        shown = ", ".join(sorted(foreign)[:FOREIGN_NAMES_SHOWN]) + more
         raise OutputDirRefused(f"{target}: the model directory also holds what mempose-export did not write "
                                f"({shown}); move it away first")
     return resolved
