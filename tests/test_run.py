@@ -14,34 +14,21 @@ import torch
 
 from mempose.data.frames import read_nocs_frame, read_simple_frame
 from mempose.data.preprocess import instance_inputs
-from mempose.data.synth import main as synth_main
 from mempose.eval.cli import main as eval_main
-from mempose.export.exporter import export_model
 from mempose.memory_bank import MemoryBank
-from mempose.model.config import get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.run import main as run_main
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("model")
-    torch.manual_seed(0)
-    model = MemPose(get_preset("tiny"))
-    mem = model.memory
-    with torch.no_grad():  # warm memory so that reads (and, when updating, merges) really happen
-        mem.bank.copy_(torch.nn.functional.layer_norm(torch.randn(mem.bank.shape), (mem.entry_dim,)))
-        mem.fill.fill_(mem.length)
-    model.save_checkpoint(root / "tiny.pt")
-    return export_model(root / "tiny.pt", verify=False, log=lambda _: None).out_dir
+def model_dir(tiny_model_dir):
+    """The shared verified tiny export (tests/conftest.py); ``tiny_checkpoint`` is its torch twin."""
+    return tiny_model_dir
 
 
 @pytest.fixture(scope="module")
-def nocs_frames(tmp_path_factory):
-    root = tmp_path_factory.mktemp("frames")
-    assert synth_main(["--out", str(root), "--frames", "4", "--seed", "5", "--split", "test",
-                       "--frames-per-scene", "2", "--no-progress"]) == 0
-    return root
+def nocs_frames(rendered_frames):
+    return rendered_frames
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -64,14 +51,14 @@ def torch_poses(checkpoint: Path, root: Path, stem: str, seed: int = 0, frame=No
             for n, (inst, _) in enumerate(prepared)}
 
 
-def test_nocs_layout_run_matches_torch_and_writes_every_output(model_dir, nocs_frames, tmp_path):
+def test_nocs_layout_run_matches_torch_and_writes_every_output(model_dir, tiny_checkpoint, nocs_frames, tmp_path):
     out = tmp_path / "out"
     code = run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--vis",
                      "--no-progress"])
     assert code == 0
     records = read_jsonl(out / "poses.jsonl")
     assert len(records) == 4 and all(r["status"] == "ok" for r in records)
-    checkpoint = model_dir.parent / "tiny.pt"
+    checkpoint = tiny_checkpoint
     for record in records:
         assert set(record["timing_ms"]) >= {"preprocess", "encoder", "memory_read", "pose_head", "postprocess"}
         expected = torch_poses(checkpoint, nocs_frames, record["frame"])
@@ -117,7 +104,7 @@ def make_simple_layout(nocs_root: Path, target: Path, stem: str) -> None:
                                                     "cy": 244.11084, "depth_scale": 0.001}))
 
 
-def test_simple_layout_gives_the_same_poses(model_dir, nocs_frames, tmp_path):
+def test_simple_layout_gives_the_same_poses(model_dir, tiny_checkpoint, nocs_frames, tmp_path):
     stem = (nocs_frames / "test_list.txt").read_text().split()[0]
     simple = tmp_path / "capture"
     make_simple_layout(nocs_frames, simple, stem)
@@ -126,7 +113,7 @@ def test_simple_layout_gives_the_same_poses(model_dir, nocs_frames, tmp_path):
     (record,) = read_jsonl(out / "poses.jsonl")
     assert record["status"] == "ok" and record["frame"] == "000000"
     assert all(o["status"] == "ok" for o in record["objects"]) and record["objects"]
-    expected = torch_poses(model_dir.parent / "tiny.pt", simple, "000000",
+    expected = torch_poses(tiny_checkpoint, simple, "000000",
                            frame=read_simple_frame(simple, "000000"))
     for obj in record["objects"]:
         ref = expected[obj["instance_id"]]
