@@ -86,10 +86,12 @@ class _Admitted:
 
 
 class _NdarrayClass(_Admitted):
-    """Stands for ``numpy.ndarray``: only ever an argument of ``_reconstruct`` (calling it would
-    allocate whatever shape the file names)."""
+    """Stands for ``numpy.ndarray``: only ever an argument of ``_reconstruct``."""
 
     __slots__ = ()
+
+    def __call__(self, *args: Any) -> None:
+        raise _Refused("pickle calls numpy.ndarray itself (it would allocate whatever shape the file names)")
 
 
 
@@ -565,4 +567,9 @@ def _read_arg(handle: BinaryIO, opcode: pickletools.OpcodeInfo, size: int) -> An
         if opcode.name.endswith("UNICODE") or opcode.name.endswith("UNICODE8"):
             return payload.decode("utf-8", "surrogatepass")
         return payload
+    if opcode.name == "STRING":  # a Python 2 str in protocol 0: any bytes (pickletools wants ASCII)
+        line = handle.readline()
+        if len(line) < 3 or line[-1:] != b"\n" or line[:1] not in (b"'", b'"') or line[-2:-1] != line[:1]:
+            raise ValueError("STRING without quotes and newline")
+        return codecs.escape_decode(line[1:-2])[0]
     return descriptor.reader(handle)
