@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from fsguard import assert_unchanged, snapshot
 
 from mempose.data import frames as fr
 from mempose.data.frames import (
@@ -416,3 +418,159 @@ def test_simple_float_depth_with_nan(tmp_path):
     cv2.imwrite(str(tmp_path / "depth" / "000000.tiff"), np.full((H, W), np.nan, dtype=np.float32))
     with pytest.raises(FrameError, match=r"000000\.tiff: depth is NaN/inf everywhere"):
         read_simple_frame(tmp_path, "000000")
+
+
+# ------------------------------------------------------------------ hostile and malformed inputs
+def test_segmentation_discovery_refuses_non_dicts_duplicates_and_hostile_pickles(tmp_path):
+    seg_dir = tmp_path / "seg"
+    seg_dir.mkdir()
+    path = seg_dir / "results_0.pkl"
+    for payload, reason in ((_seg_result("data/real/test/scene_1/0000"), None),
+                            ([_seg_result("data/real/test/scene_1/0000")], "must be a dict, got list"),
+                            ("data/real/test/scene_1/0000", "must be a dict, got str"),
+                            ({"pred_masks": np.zeros((2, 2, 0), bool)}, "lack an 'image_path' string"),
+                            ({"image_path": 7}, "lack an 'image_path' string")):
+        path.write_bytes(pickle.dumps(payload, protocol=4))
+        if reason is None:
+            assert list(dict.keys(find_segmentation_results(seg_dir))) == ["real/test/scene_1/0000"]
+            continue
+        with pytest.raises(FrameError, match=f"results_0.pkl: segmentation results {reason}"):
+            find_segmentation_results(seg_dir)
+    path.write_bytes(pickle.dumps(_seg_result("data/real/test/scene_1/0000"), protocol=2))
+    (seg_dir / "results_1.pkl").write_bytes(pickle.dumps(_seg_result("real/test/scene_1/0000"), protocol=2))
+    with pytest.raises(FrameError, match=r"results_1.pkl: image_path 'real/test/scene_1/0000' also in .*results_0.pkl"):
+        find_segmentation_results(seg_dir)
+    (seg_dir / "results_1.pkl").unlink()
+    sentinel = tmp_path / "ran"
+
+    class Hostile:
+        def __reduce__(self):
+            return os.system, (f"touch {sentinel}",)
+
+    path.write_bytes(pickle.dumps({**_seg_result("data/real/test/scene_1/0000"), "pred_scores": Hostile()}, protocol=4))
+    write_nocs_frame(tmp_path / "frames", "scene_1/0000", label=False, mask=False)
+    before = snapshot(tmp_path)
+    with pytest.raises(FrameError, match="results_0.pkl: refused to load the segmentation results: pickle wants to "
+                                         "call posix.system"):
+        find_segmentation_results(seg_dir)
+    with pytest.raises(FrameError, match="refused to load the segmentation results"):
+        read_nocs_frame(tmp_path / "frames", "scene_1/0000", segmentation=path)
+    assert not sentinel.exists()
+    assert_unchanged(before, tmp_path)
+
+
+def test_check_simple_layout_names_the_file_and_the_reason(tmp_path):
+    write_simple(tmp_path, labels={"1": "mug", "2": "bowl"})
+    fr.check_simple_layout(tmp_path)
+    camera = {"fx": 615.0, "fy": 616.0, "cx": 320.0, "cy": 240.0, "depth_scale": 0.001}
+    bad_cameras = [
+        ([1, 2, 3], "must be a JSON object"),
+        ({k: v for k, v in camera.items() if k != "fy"}, "lacks fy"),
+        ({**camera, "fx": "615"}, "fx must be a finite number, got '615'"),
+        ({**camera, "fx": True}, "fx must be a finite number, got True"),
+        ({**camera, "fx": 0}, "fx must be positive, got 0"),
+        ({**camera, "fy": -600.0}, "fy must be positive"),
+        ({**camera, "cx": float("nan")}, "cx must be a finite number, got nan"),
+        ({**camera, "cy": 10**400}, "cy must be a finite number"),
+        ({**camera, "depth_scale": 0}, "depth_scale must be a positive finite number, got 0"),
+        ({**camera, "depth_scale": float("inf")}, "depth_scale must be a positive finite number, got inf"),
+        ({**camera, "depth_scale": None}, "depth_scale must be a positive finite number, got None"),
+    ]
+    for content, reason in bad_cameras:
+        (tmp_path / "camera.json").write_text(json.dumps(content))
+        with pytest.raises(FrameError, match=rf"camera\.json: .*{reason[:24]}") as info:
+            fr.check_simple_layout(tmp_path)
+        assert reason in str(info.value)
+        with pytest.raises(FrameError, match="camera.json"):  # the frame reader applies the same rules
+            read_simple_frame(tmp_path, "000000")
+    # Given intrinsics, camera.json's fx..cy are not used (only depth_scale is checked).
+    (tmp_path / "camera.json").write_text(json.dumps({"fx": "unused", "depth_scale": 0.0005}))
+    fr.check_simple_layout(tmp_path, intrinsics=REAL275)
+    assert read_simple_frame(tmp_path, "000000", intrinsics=REAL275).depth_m[0, 0] == pytest.approx(0.5)
+    (tmp_path / "camera.json").unlink()
+    with pytest.raises(FrameError, match=r"camera\.json: missing camera file"):
+        fr.check_simple_layout(tmp_path)
+    fr.check_simple_layout(tmp_path, intrinsics=REAL275)
+    (tmp_path / "camera.json").write_text(json.dumps(camera))
+    for content, reason in (([["1", "mug"]], "labels must be a JSON object"),
+                            ({"one": "mug"}, "instance id 'one' is not an integer"),
+                            ({"1": 5}, "the category of instance '1' must be a string, got 5"),
+                            ({"1": None}, "must be a string, got None")):
+        (tmp_path / "labels.json").write_text(json.dumps(content))
+        with pytest.raises(FrameError, match=r"labels\.json: ") as info:
+            fr.check_simple_layout(tmp_path)
+        assert reason in str(info.value)
+    (tmp_path / "labels.json").write_text("x" * (fr.SMALL_FILE_MAX_BYTES + 1))
+    with pytest.raises(FrameError, match=r"labels\.json: .*bytes, above the"):
+        fr.check_simple_layout(tmp_path)
+    (tmp_path / "labels.json").unlink()
+    fr.check_simple_layout(tmp_path)  # labels.json is optional (per-frame labels may exist)
+
+
+def _patch_tiff_size(data: bytes, width: int, height: int) -> bytes:
+    """The first IFD's ImageWidth / ImageLength set to LONG values (little-endian TIFF)."""
+    data = bytearray(data)
+    offset = int.from_bytes(data[4:8], "little")
+    for k in range(int.from_bytes(data[offset:offset + 2], "little")):
+        entry = offset + 2 + 12 * k
+        tag = int.from_bytes(data[entry:entry + 2], "little")
+        if tag in (256, 257):
+            data[entry + 2:entry + 4] = (4).to_bytes(2, "little")
+            data[entry + 8:entry + 12] = (width if tag == 256 else height).to_bytes(4, "little")
+    return bytes(data)
+
+
+def test_pixel_cap_from_png_jpeg_and_tiff_headers(tmp_path, monkeypatch):
+    write_simple(tmp_path, labels={"1": "mug", "2": "bowl"})
+    assert len(read_simple_frame(tmp_path, "000000", max_pixels=W * H).instances) == 2
+    cap = W * H - 1
+    with pytest.raises(FrameError, match=rf"color.000000\.png: refused the colour image: {W}x{H} = {W * H} "
+                                         rf"pixels is above the cap of {cap} \(max_pixels\)"):
+        read_simple_frame(tmp_path, "000000", max_pixels=cap)
+    # JPEG colour: sized from its SOF marker (after the APP0 segment OpenCV writes)
+    bgr = cv2.imread(str(tmp_path / "color" / "000000.png"))
+    (tmp_path / "color" / "000000.png").unlink()
+    jpeg = tmp_path / "color" / "000000.jpg"
+    cv2.imwrite(str(jpeg), bgr)
+    assert read_simple_frame(tmp_path, "000000", max_pixels=W * H).rgb.shape == (H, W, 3)
+    with pytest.raises(FrameError, match=rf"000000\.jpg: refused the colour image: {W}x{H} "):
+        read_simple_frame(tmp_path, "000000", max_pixels=cap)
+    data = bytearray(jpeg.read_bytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5:sof + 9] = (60000).to_bytes(2, "big") * 2  # height, width
+    jpeg.write_bytes(bytes(data))
+    before = snapshot(tmp_path)
+    with pytest.raises(FrameError, match=r"000000\.jpg: refused the colour image: 60000x60000 = 3600000000 pixels"):
+        read_simple_frame(tmp_path, "000000")
+    assert_unchanged(before, tmp_path)
+    cv2.imwrite(str(jpeg), bgr)
+    # float32 TIFF depth: sized from its first IFD
+    (tmp_path / "depth" / "000000.png").unlink()
+    tiff = tmp_path / "depth" / "000000.tiff"
+    ok, encoded = cv2.imencode(".tiff", np.full((H, W), 0.7, np.float32))
+    tiff.write_bytes(encoded.tobytes())
+    assert read_simple_frame(tmp_path, "000000").depth_m[0, 0] == pytest.approx(0.7)
+    tiff.write_bytes(_patch_tiff_size(encoded.tobytes(), 100000, 100000))
+    with pytest.raises(FrameError, match=r"000000\.tiff: refused the depth image: 100000x100000 = 10000000000"):
+        read_simple_frame(tmp_path, "000000")
+    tiff.write_bytes(encoded.tobytes())
+    # A format these readers do not size (BMP) is decoded only when small.
+    ok, bmp = cv2.imencode(".bmp", bgr)
+    jpeg.unlink()
+    (tmp_path / "color" / "000000.png").write_bytes(bmp.tobytes())  # content decides, not the name
+    assert read_simple_frame(tmp_path, "000000").rgb.shape == (H, W, 3)
+    monkeypatch.setattr(fr, "UNPARSED_IMAGE_MAX_BYTES", len(bmp) - 1)
+    with pytest.raises(FrameError, match=rf"refused the colour image: not a PNG, JPEG or TIFF header this reader "
+                                         rf"can size, and {len(bmp)} bytes is above the {len(bmp) - 1}"):
+        read_simple_frame(tmp_path, "000000")
+
+
+def test_image_file_larger_than_its_header_allows(tmp_path):
+    write_nocs_frame(tmp_path, "0000")
+    path = tmp_path / "0000_mask.png"
+    most = W * H * fr.IMAGE_BYTES_PER_PIXEL + fr.IMAGE_METADATA_BYTES
+    with open(path, "ab") as handle:  # trailing bytes after IEND: decoders ignore them
+        handle.truncate(most + 1)
+    with pytest.raises(FrameError, match=rf"0000_mask\.png: refused the mask image: {most + 1} bytes is more "
+                                         rf"than a {W}x{H} image can take \({most}\)"):
+        read_nocs_frame(tmp_path, "0000")
