@@ -2,11 +2,13 @@
 cases of every rule, persistence and the no-torch import of the runtime package."""
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -615,3 +617,45 @@ def test_import_without_torch():
                             timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
+
+
+# --------------------------------------------------------------------------- hostile archives
+def write_members(path, **members) -> None:
+    """An npz-like zip of raw ``<name>.npy`` members (bytes written as given)."""
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(f"{name}.npy", data)
+
+
+def npy_bytes(array, **kw) -> bytes:
+    handle = io.BytesIO()
+    np.save(handle, array, **kw)
+    return handle.getvalue()
+
+
+def test_members_are_checked_from_their_headers_before_they_are_read(tmp_path):
+    """(A real deflate bomb, with peak RSS, is in test_hostile_files.py.)"""
+    bank, path = saved_bank(tmp_path)
+    state = {key: npy_bytes(value) for key, value in bank.state().items()}
+    state["metadata"] = npy_bytes(np.array(json.dumps(bank.metadata())))
+    arrays = bank_module.read_bank_archive(path, expected_shape=(3, 5, 4))
+    assert set(arrays) == {"bank", "fill", "fifo_ptr", "metadata"} and arrays["bank"].shape == (3, 5, 4)
+
+    cases = [
+        ({"bank": state["bank"] + b"\0" * 8},
+         "member bank.npy is {} bytes uncompressed but its header (float32 (3, 5, 4)) implies {}"),
+        ({"fill": npy_bytes(np.zeros(4, np.int64))}, "fill (4,) and fifo_ptr (3,) must both be (3,)"),
+        ({"fifo_ptr": npy_bytes(np.array([None, 1, 2], dtype=object), allow_pickle=True)},
+         "member fifo_ptr.npy holds Python objects"),
+        ({"metadata": npy_bytes(np.array("x" * (bank_module.MAX_METADATA_BYTES // 4 + 1)))},
+         "metadata is <U262145 () (1048580 bytes), expected one string of at most 1048576 bytes"),
+        ({"metadata": npy_bytes(np.zeros(3))}, "metadata is float64 (3,)"),
+        ({"bank": npy_bytes(np.zeros((3, 5, 4), ">f4"))}, "bank is >f4 (3, 5, 4), expected float32"),
+    ]
+    for change, reason in cases:
+        members = {**state, **change}
+        write_members(path, **members)
+        if "{}" in reason:
+            size = len(members["bank"])
+            reason = reason.format(size, size - 8)
+        expect_error(path, reason)
