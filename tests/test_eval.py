@@ -849,3 +849,47 @@ def test_package_never_imports_torch_and_runs_as_module(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert "| bowl | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 |" in done.stdout
+
+
+def test_cli_json_never_replaces_a_file_without_overwrite(tmp_path):
+    import subprocess
+    import sys
+
+    from fsguard import assert_unchanged, snapshot
+
+    write_pickle(tmp_path / "frame.pkl", perfect_image(np.random.default_rng(0), ["bowl"]))
+    mine = tmp_path / "notes.json"
+    mine.write_text("my own notes\n")
+    before = snapshot(tmp_path)
+    for target in (mine, tmp_path):  # an existing file, a folder
+        done = subprocess.run([sys.executable, "-m", "mempose.eval.cli", str(tmp_path / "frame.pkl"),
+                               "--json", str(target)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and done.stdout == ""  # refused before any result was read
+        (line,) = done.stderr.splitlines()
+        assert line.startswith(f"mempose-eval: error: --json {target}: ")
+        assert ("exists; pass --overwrite" if target == mine else "is a directory") in line
+    assert_unchanged(before, tmp_path)
+    # --overwrite replaces it atomically: the new table, no temporary file left beside it
+    assert cli.main([str(tmp_path / "frame.pkl"), "--json", str(mine), "--overwrite"]) == 0
+    assert json.loads(mine.read_text())["per_class"]["bowl"]["IoU25"] == pytest.approx(100.0, abs=1e-4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frame.pkl", "notes.json"]
+
+
+def test_cli_skip_bad_skips_a_refused_pickle_without_running_it(tmp_path, capsys):
+    import os
+
+    sentinel = tmp_path / "ran"
+
+    class Hostile:
+        def __reduce__(self):
+            return os.system, (f"touch {sentinel}",)
+
+    write_pickle(tmp_path / "a_good.pkl", perfect_image(np.random.default_rng(0), ["can"]))
+    write_pickle(tmp_path / "b_hostile.pkl", {"image_path": "x", "pred_scores": Hostile()})
+    assert cli.main([str(tmp_path)]) == 2
+    assert "b_hostile.pkl: refused to load the results: pickle wants to call posix.system" in capsys.readouterr().err
+    assert cli.main([str(tmp_path), "--skip-bad"]) == 0
+    captured = capsys.readouterr()
+    assert "skipped" in captured.err and "b_hostile.pkl: refused" in captured.err
+    assert "1 images evaluated" in captured.out
+    assert not sentinel.exists()
