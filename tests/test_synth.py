@@ -4,12 +4,15 @@ and naive twins, the NOCS file layout read back with cv2, determinism and the CL
 import json
 import math
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import open3d as o3d
 import pytest
+from fsguard import assert_unchanged, snapshot
 
 from mempose.data import shapes as S
 from mempose.data import synth
@@ -685,3 +688,64 @@ def test_train_and_test_instances_disjoint(tmp_path):
                 used[split] |= set(pickle.load(f)["model_list"])
         assert used[split] <= pools[split]
     assert not used["train"] & used["test"]
+
+
+# --------------------------------------------------------------------------------------------
+# --out: never overwrite what mempose-synth did not write
+# --------------------------------------------------------------------------------------------
+
+SMALL = ["--frames-per-scene", "1", "--instances-per-category", "2", "--no-noise", "--no-progress"]
+
+
+def synth_cli(out, frames, *extra):
+    """mempose-synth in a real subprocess -> (exit status, stderr lines)."""
+    done = subprocess.run([sys.executable, "-m", "mempose.data.synth", "--out", str(out), "--frames", str(frames),
+                           *SMALL, *extra], capture_output=True, text=True, timeout=300)
+    return done.returncode, done.stderr.splitlines()
+
+
+def test_out_refuses_a_folder_that_is_not_its_own(tmp_path):
+    user = tmp_path / "photos"
+    user.mkdir()
+    (user / "holiday.png").write_bytes(b"not ours")
+    (tmp_path / "file").write_text("a file")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "dataset.json").write_text(json.dumps({"generator": "someone else", "splits": {}}))
+    before = snapshot(tmp_path)
+    for out, reason in ((user, "not empty and not a mempose-synth dataset (no dataset.json of its own)"),
+                        (tmp_path / "file", "exists and is not a folder"),
+                        (tmp_path / "foreign", "its dataset.json was not written by mempose-synth")):
+        code, lines = synth_cli(out, 1)
+        assert code == 2 and len(lines) == 1, lines
+        assert lines[0].startswith(f"mempose-synth: --out {out}: {reason}"), lines
+    assert_unchanged(before, tmp_path)
+
+
+def test_out_replaces_its_own_split_only_with_overwrite(tmp_path):
+    out = tmp_path / "data"
+    assert synth.main(["--out", str(out), "--frames", "3", *SMALL, "--split", "train"]) == 0
+    assert synth.main(["--out", str(out), "--frames", "1", *SMALL, "--split", "test"]) == 0  # a new split: fine
+    (out / "train" / "scene_1" / "my_notes.txt").write_text("keep me")
+    before = snapshot(tmp_path)
+    code, lines = synth_cli(out, 2, "--split", "train")
+    assert code == 2 and lines == [f"mempose-synth: --out {out}: already holds a 'train' split; pass --overwrite "
+                                   f"to replace it"]
+    assert_unchanged(before, tmp_path)
+
+    # --overwrite with fewer frames: its own files are replaced or removed, the user's file stays
+    assert synth.main(["--out", str(out), "--frames", "2", *SMALL, "--split", "train", "--seed", "9",
+                       "--overwrite"]) == 0
+    assert (out / "train_list.txt").read_text().split() == ["train/scene_1/0000", "train/scene_2/0000"]
+    assert not (out / "train" / "scene_3").exists()
+    assert (out / "train" / "scene_1" / "my_notes.txt").read_text() == "keep me"
+    info = json.loads((out / "dataset.json").read_text())
+    assert info["splits"]["train"]["seed"] == 9 and info["splits"]["train"]["frames"] == 2
+    assert "test" in info["splits"] and (out / "test" / "scene_1" / "0000_color.png").is_file()
+
+    # A file where a new frame would go that the dataset's list does not name is not its own: refused.
+    (out / "train" / "scene_3").mkdir()
+    (out / "train" / "scene_3" / "0000_color.png").write_bytes(b"someone's image")
+    before = snapshot(tmp_path)
+    code, lines = synth_cli(out, 3, "--split", "train", "--overwrite")
+    assert code == 2 and len(lines) == 1 and "0000_color.png exists and is not a file of this dataset's" in lines[0]
+    assert_unchanged(before, tmp_path)
