@@ -22,8 +22,8 @@ as latin1, which Python 2 pickles of NumPy arrays need (the NOCS tools date from
 
 Memory: a file above ``max_bytes`` (default :data:`MAX_DATA_PICKLE_BYTES`) is refused before it
 is read, and no admitted call allocates more than the file holds (an empty array is all
-``_reconstruct`` may build; the data comes from the file), so loading costs about twice the
-file's size at most.
+``_reconstruct`` may build, ``bytes()`` takes no size, array data comes from the file), so a load
+costs a small multiple of the file's size (its strings, their bytes, the arrays) at most.
 
 :func:`scan_data_pickle` checks the globals a file names without building anything (it walks
 the opcodes and skips over the payloads), e.g. while discovering hundreds of segmentation files.
