@@ -139,6 +139,19 @@ class StopSignals:
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
 
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        """Defer the signals inside (a frame's line and its memory checkpoint go together), raise after."""
+        outer = self.deferred
+        self.deferred = True
+        try:
+            yield
+        finally:
+            self.deferred = outer
+            if not outer and self.pending is not None:
+                signum, self.pending = self.pending, None
+                raise Interrupted(signum)
+
 
 class OneLineParser(argparse.ArgumentParser):
     """argparse whose errors are a UsageError (one line on stderr, exit 2) instead of usage text."""
@@ -401,17 +414,20 @@ class Runner:
     """Processes frames one by one and writes every output as soon as a frame is done.
 
     ``append``: continue an existing ``poses.jsonl`` (``--resume``). ``checkpoint``: the updating
-    memory's checkpoint, committed after each line.
+    memory's checkpoint, committed after each line. ``signals``: SIGINT / SIGTERM wait while a line and
+    its checkpoint are written.
     """
 
     def __init__(self, session: PoseSession, source: FrameSource, out_dir: Path, vis: bool, seed: int = 0,
-                 append: bool = False, checkpoint: MemoryCheckpoint | None = None) -> None:
+                 append: bool = False, checkpoint: MemoryCheckpoint | None = None,
+                 signals: StopSignals | None = None) -> None:
         self.session = session
         self.source = source
         self.out_dir = out_dir
         self.vis = vis
         self.seed = seed
         self.checkpoint = checkpoint
+        self.signals = signals
         self.poses_file = open(out_dir / POSES_FILE, "a" if append else "w")
         self.timings: dict[str, list[float]] = {s: [] for s in STAGES}
         self.frame_seconds: list[float] = []
@@ -505,9 +521,10 @@ class Runner:
         self.frame_seconds.append(time.perf_counter() - start)
         self.timed_statuses.append(record["status"])
         self.count(record)
-        self.write_line(record)
-        if self.checkpoint is not None:
-            self.checkpoint.commit(index + 1)
+        with self.signals.held() if self.signals is not None else contextlib.nullcontext():
+            self.write_line(record)
+            if self.checkpoint is not None:
+                self.checkpoint.commit(index + 1)
         return record
 
     def draw(self, frame: Frame, objects: list[dict], name: str) -> None:
@@ -912,7 +929,7 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
     if checkpoint is not None:
         checkpoint.commit(first)
     runner = Runner(session, source, out_dir, vis=args.vis, seed=args.seed, append=resume is not None,
-                    checkpoint=checkpoint)
+                    checkpoint=checkpoint, signals=signals)
     for record in resume.records if resume is not None else []:
         runner.count(record)
 
