@@ -37,7 +37,7 @@ def tiny_dir(tmp_path_factory):
         mem.bank.copy_(torch.nn.functional.layer_norm(torch.randn(mem.bank.shape), (mem.entry_dim,)))
         mem.fill.fill_(mem.length)
     model.save_checkpoint(root / "tiny.pt")
-    return model.eval(), export_model(root / "tiny.pt", verify=False, log=lambda _: None).out_dir
+    return model.eval(), export_model(root / "tiny.pt", verify=True, verify_frames=1, log=lambda _: None).out_dir
 
 
 @pytest.fixture(scope="module")
@@ -165,15 +165,16 @@ def test_bf16_backbone_of_the_trained_model_keeps_poses_within_the_tolerances(tm
     from mempose.export.quantize import compare_sessions
 
     model_dir = export_model(SHIPPED_TINY, tmp_path / "tiny", verify=False, log=lambda _: None).out_dir
+    unverified = {"allow_unverified": True}  # exported with verify=False: this test compares backends
     has_bf16 = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        bf16 = PoseSession(model_dir, backend="openvino", precision="bf16")
+        bf16 = PoseSession(model_dir, backend="openvino", precision="bf16", **unverified)
     precisions = {name: graph.inference_precision for name, graph in bf16.sessions.items()}
     assert precisions == {"encoder": ("bf16" if has_bf16 else "f32") + "+f32", "memory_read": "f32",
                           "pose_head": "f32"}
     assert has_bf16 or any("instead of the bf16 hint" in str(w.message) for w in caught)
-    record = compare_sessions(PoseSession(model_dir), bf16, objects=12)
+    record = compare_sessions(PoseSession(model_dir, **unverified), bf16, objects=12)
     assert record["objects"] == 12
     assert record["passed"], record["rotation_deg"]
     # measured with AMX: rotation max 0.026 deg, translation max 0.005 cm

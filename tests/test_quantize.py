@@ -25,12 +25,12 @@ CHECK_OBJECTS = 10
 
 @pytest.fixture(scope="module")
 def int8_dir(tmp_path_factory) -> tuple[Path, str]:
-    """The shipped trained tiny model exported with --int8 through the CLI, and its log."""
+    """The shipped trained tiny model exported (verified, so that mempose-run takes it) with --int8
+    through the CLI, and its log."""
     out = tmp_path_factory.mktemp("int8") / "tiny"
     log = io.StringIO()
     with contextlib.redirect_stdout(log):
-        code = export_main([str(SHIPPED_TINY), "-o", str(out), "--no-verify", "--int8",
-                            "--int8-objects", str(CHECK_OBJECTS)])
+        code = export_main([str(SHIPPED_TINY), "-o", str(out), "--int8", "--int8-objects", str(CHECK_OBJECTS)])
     assert code == 0, log.getvalue()
     return out, log.getvalue()
 

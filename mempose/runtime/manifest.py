@@ -34,6 +34,7 @@ import json
 import math
 import os
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -50,7 +51,7 @@ STATUS_STAGING = "staging"  # written first by the exporter, while it still work
 STATUS_COMPLETE = "complete"  # written last, when the export finished
 STATUSES = (STATUS_STAGING, STATUS_COMPLETE)
 UNVERIFIED_FLAG = "--allow-unverified"  # mempose-run's flag that runs an unverified directory anyway
-MAX_MANIFEST_BYTES = 16 << 20  # an export's manifest is ~8 KB (~30 KB with --int8 accuracy records); never read a huge one
+MAX_MANIFEST_BYTES = 16 << 20  # an export's manifest: ~8 KB (~30 KB with --int8 accuracy); never read a huge one
 
 # numpy dtype name in the manifest -> onnxruntime's NodeArg.type of the same tensor element type
 ORT_TENSOR_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
@@ -119,6 +120,8 @@ def number(minimum: float | None = None, positive: bool = False, infinite_ok: bo
     def check(value: Any, where: str) -> None:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _Invalid(where, f"must be a number {_got(value)}")
+        if isinstance(value, int) and abs(value) > sys.float_info.max:  # math on it would overflow
+            raise _Invalid(where, f"must be a number within the float range {_got(value)}")
         if math.isnan(value) or (math.isinf(value) and not infinite_ok):
             raise _Invalid(where, f"must be a finite number {_got(value)}")
         if minimum is not None and value < minimum:
@@ -230,9 +233,20 @@ def dimension() -> Check:
     return check
 
 
+def batched_shape() -> Check:
+    """A tensor shape: its axes, the first the dynamic batch axis (every graph runs any batch size)."""
+    axes = list_of(dimension(), nonempty=True)
+
+    def check(value: Any, where: str) -> None:
+        axes(value, where)
+        if value[0] != BATCH_AXIS:
+            raise _Invalid(where, f"must start with the {BATCH_AXIS!r} axis {_got(value)}")
+    return check
+
+
 def tensor_list() -> Check:
     """Tensor specs of one side of a graph: non-empty, names unique."""
-    item = record({"name": text(), "dtype": text(tuple(ORT_TENSOR_TYPES)), "shape": list_of(dimension())})
+    item = record({"name": text(), "dtype": text(tuple(ORT_TENSOR_TYPES)), "shape": batched_shape()})
     each = list_of(item, nonempty=True)
 
     def check(value: Any, where: str) -> None:

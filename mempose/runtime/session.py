@@ -11,11 +11,14 @@ preprocessed: crop, points, chosen pixels) exactly as ``MemPose.forward`` does i
 
 Objects whose category buffer is not yet full skip the read (F_aug = F_global), as in torch.
 
-The encoder runs in chunks of at most ``max_batch`` objects: its activations grow with the batch
-(a frame of 300 objects in one run peaked at 5.3-8.9 GB with the tiny model), while its outputs are
-small per object. Each object's encoder output does not depend on the others in its batch, so the
-concatenated chunks are the batch's outputs; the memory update, read and pose head then run on the
-whole batch in batch order, as before.
+Each graph runs in chunks of at most ``max_batch`` objects: activations grow with the batch (a frame
+of 300 objects in one run peaked at 5.3-8.9 GB with the tiny model), while the outputs are small per
+object. Every graph computes each object on its own, so the concatenated chunks are the batch's
+outputs. The memory update runs on the whole batch in batch order between the encoder and the read,
+as before, so every read sees the bank after the whole batch's updates, chunked or not. Measured
+(tiny, onnxruntime 1.32): chunks of 2 or more objects give the unchunked outputs bit for bit; a run
+of one object differs by up to 4e-7 in the encoder's outputs (onnxruntime's kernels for a batch of
+one), which equal chunks avoid for max_batch >= 3.
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "int8", "bf16")
-DEFAULT_MAX_BATCH = 16  # objects per encoder run; see max_batch in PoseSession
+DEFAULT_MAX_BATCH = 16  # objects per graph run; see max_batch in PoseSession
 
 
 def check_precision_backend(precision: str, backend: str) -> None:
@@ -84,7 +87,7 @@ class PoseSession:
             or failed that check; refused by default (``mempose-run --allow-unverified``).
         allow_staging: accept a manifest with ``status: "staging"``: only for the exporter's own
             checks of the directory it is still writing.
-        max_batch: most objects per encoder run (None: the whole batch in one run); results are
+        max_batch: most objects per graph run (None: the whole batch in one run); results are
             those of one run, memory stays bounded for frames with many objects.
 
     Raises:
@@ -239,7 +242,7 @@ class PoseSession:
         feeds = {"rgb": rgb, "points": points, "choose_idx": choose_idx}
         for level, idx in enumerate(fps_idx):
             feeds[f"fps_idx{level}"] = np.ascontiguousarray(idx, dtype=np.int64)
-        encoded = self._encode(feeds, len(category))
+        encoded = self._run_in_chunks("encoder", feeds, len(category))
         global_feats, keypoints, centroid = encoded["global_feats"], encoded["keypoints"], encoded["centroid"]
         timing["encoder"] = (time.perf_counter() - start) * 1e3
 
@@ -256,29 +259,31 @@ class PoseSession:
             warm = self.bank.warm()[category]
             if warm.any():
                 rows = self.bank.rows(category[warm])
-                (read,) = self.sessions["memory_read"].run(
-                    None, {"global_feats": np.ascontiguousarray(global_feats[warm]), "memory_rows": rows}
-                )
+                read = self._run_in_chunks("memory_read", {"global_feats": np.ascontiguousarray(global_feats[warm]),
+                                                           "memory_rows": rows}, int(warm.sum()))
                 aug_feats = global_feats.copy()
-                aug_feats[warm] = read
+                aug_feats[warm] = read["aug_feats"]
         timing["memory_read"] = (time.perf_counter() - start) * 1e3
 
         start = time.perf_counter()
-        rotation, translation, size, kpt_nocs = self.sessions["pose_head"].run(
-            None, {"aug_feats": aug_feats, "keypoints": keypoints, "category": category, "centroid": centroid}
-        )
+        head = self._run_in_chunks("pose_head", {"aug_feats": aug_feats, "keypoints": keypoints, "category": category,
+                                                 "centroid": centroid}, len(category))
         timing["pose_head"] = (time.perf_counter() - start) * 1e3
-        return PoseBatch(rotation, translation, size, kpt_nocs, keypoints + centroid[:, None, :], timing)
+        return PoseBatch(head["rotation"], head["translation"], head["size"], head["kpt_nocs"],
+                         keypoints + centroid[:, None, :], timing)
 
-    def _encode(self, feeds: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
-        """Encoder outputs by name for the whole batch, run in chunks of at most ``max_batch`` objects."""
-        encoder = self.sessions["encoder"]
-        names = [o.name for o in encoder.get_outputs()]
-        step = batch if self.max_batch is None else self.max_batch
-        if batch <= step:
-            return dict(zip(names, encoder.run(None, feeds)))
-        chunks = [encoder.run(None, {key: value[first:first + step] for key, value in feeds.items()})
-                  for first in range(0, batch, step)]
+    def _run_in_chunks(self, graph: str, feeds: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
+        """The graph's outputs by name for ``batch`` objects, run in chunks of at most ``max_batch``."""
+        session = self.sessions[graph]
+        names = [o.name for o in session.get_outputs()]
+        if self.max_batch is None or batch <= self.max_batch:
+            return dict(zip(names, session.run(None, feeds)))
+        # Equal chunks (sizes differ by at most one): no small tail run, and with max_batch >= 3 no run
+        # of a single object, whose kernels onnxruntime picks differently (outputs differ by ~4e-7).
+        count = -(-batch // self.max_batch)
+        bounds = [batch * index // count for index in range(count + 1)]
+        chunks = [session.run(None, {key: value[first:last] for key, value in feeds.items()})
+                  for first, last in zip(bounds, bounds[1:])]
         return {name: np.concatenate([chunk[index] for chunk in chunks]) for index, name in enumerate(names)}
 
 
