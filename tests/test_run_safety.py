@@ -339,6 +339,18 @@ def test_an_unexpected_failure_goes_to_error_log_with_one_line(tiny_model_dir, f
     assert len(strict_json_lines(out / "poses.jsonl")) == 6
 
 
+def test_a_failed_save_memory_at_the_end_still_writes_the_summary(tiny_model_dir, frames, tmp_path):
+    out, bank = tmp_path / "out", tmp_path / "bank.npz"
+    child = start_run(run_args(tiny_model_dir, frames, out, "--update-memory", "--save-memory", str(bank)))
+    wait_for_lines(out / "poses.jsonl", 1, child)
+    bank.mkdir()  # the bank's final atomic write will fail
+    _, err = child.communicate(timeout=CHILD_TIMEOUT_S)
+    assert child.returncode == 1
+    assert f"--save-memory {bank}: Is a directory" in one_line(err)
+    summary = strict_json_file(out / "summary.json")
+    assert summary["frames"] == 6 and summary["saved_memory"] is None and "Is a directory" in summary["save_memory_error"]
+
+
 # ------------------------------------------------------------------------------------- wrong results
 def test_a_bank_of_huge_values_gives_object_errors_and_strict_json(tiny_model_dir, frames, tmp_path):
     model = tmp_path / "model"

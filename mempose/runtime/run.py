@@ -410,6 +410,22 @@ def read_memory_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]
 
 
 # ------------------------------------------------------------------------------------------ runner
+@dataclass
+class LineTally:
+    """What the summary needs of one ``poses.jsonl`` line (kept small: a resume holds one per frame)."""
+
+    status: str
+    objects: int
+    objects_failed: int
+    timing_ms: dict[str, float]
+
+    @classmethod
+    def of(cls, record: dict[str, Any]) -> "LineTally":
+        objects = record["objects"]
+        return cls(str(record["status"]), len(objects), sum(o["status"] != "ok" for o in objects),
+                   {stage: float(record["timing_ms"].get(stage, 0.0)) for stage in STAGES})
+
+
 class Runner:
     """Processes frames one by one and writes every output as soon as a frame is done.
 
@@ -443,15 +459,15 @@ class Runner:
         self.poses_file.flush()
         os.fsync(self.poses_file.fileno())
 
-    def count(self, record: dict[str, Any]) -> None:
+    def count(self, line: LineTally) -> None:
         """Add a frame's line to the counts and per-stage timings of the summary."""
         self.counts["frames"] += 1
-        self.counts["frames_failed"] += record["status"] != "ok"
-        self.counts["objects"] += len(record["objects"])
-        self.counts["objects_failed"] += sum(o["status"] != "ok" for o in record["objects"])
-        if record["status"] == "ok":
+        self.counts["frames_failed"] += line.status != "ok"
+        self.counts["objects"] += line.objects
+        self.counts["objects_failed"] += line.objects_failed
+        if line.status == "ok":
             for stage in STAGES:
-                self.timings[stage].append(float(record["timing_ms"].get(stage, 0.0)))
+                self.timings[stage].append(line.timing_ms.get(stage, 0.0))
 
     def process(self, index: int, name: str) -> dict[str, Any]:
         start = time.perf_counter()
@@ -520,7 +536,7 @@ class Runner:
         record["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
         self.frame_seconds.append(time.perf_counter() - start)
         self.timed_statuses.append(record["status"])
-        self.count(record)
+        self.count(LineTally.of(record))
         with self.signals.held() if self.signals is not None else contextlib.nullcontext():
             self.write_line(record)
             if self.checkpoint is not None:
@@ -692,18 +708,19 @@ class ResumePoint:
 
     lines: int
     offset: int
-    records: list[dict[str, Any]]  # the kept lines' status, objects and timings (for the summary)
+    tallies: list[LineTally]  # of the kept lines, for the summary
 
 
-def scan_poses(path: Path, names: list[str]) -> tuple[list[int], list[dict[str, Any]]]:
-    """Byte offsets after each complete line of ``poses.jsonl`` and the lines' summaries.
+def scan_poses(path: Path, names: list[str]) -> tuple[list[int], list[LineTally]]:
+    """Byte offsets after each complete line of ``poses.jsonl`` (0 first) and the lines' tallies.
 
     A last line without its newline is what a kill leaves: dropped (the frame is redone). Any other
     damage, or a line of another frame than the run's order says, refuses the resume.
     """
-    offsets, records = [0], []
+    offsets: list[int] = [0]
+    tallies: list[LineTally] = []
     if not path.is_file():
-        return offsets, records
+        return offsets, tallies
     with open(path, "rb") as handle:
         while True:
             line = handle.readline(MAX_LINE_BYTES + 1)
@@ -711,15 +728,13 @@ def scan_poses(path: Path, names: list[str]) -> tuple[list[int], list[dict[str, 
                 break
             if not line.endswith(b"\n"):
                 if len(line) > MAX_LINE_BYTES:
-                    raise UsageError(f"--resume: {path}: line {len(records) + 1} is longer than "
+                    raise UsageError(f"--resume: {path}: line {len(tallies) + 1} is longer than "
                                      f"{MAX_LINE_BYTES} bytes; not a poses.jsonl of mempose-run")
                 break
-            number = len(records) + 1
+            number = len(tallies) + 1
             try:
                 record = json.loads(line, parse_constant=_reject_constant)
-                frame, status, objects = record["frame"], record["status"], record["objects"]
-                timing = {s: float(record["timing_ms"].get(s, 0.0)) for s in STAGES}
-                statuses = [o["status"] for o in objects]
+                frame, tally = record["frame"], LineTally.of(record)
             except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 raise UsageError(f"--resume: {path}: line {number} is not a complete frame record ({exc}); "
                                  f"use --overwrite") from None
@@ -727,9 +742,9 @@ def scan_poses(path: Path, names: list[str]) -> tuple[list[int], list[dict[str, 
                 expected = names[number - 1] if number <= len(names) else "no frame"
                 raise UsageError(f"--resume: {path}: line {number} is frame {frame!r}, the run's frame "
                                  f"{number} is {expected!r}; use --overwrite")
-            records.append({"status": status, "timing_ms": timing, "objects": [{"status": s} for s in statuses]})
+            tallies.append(tally)
             offsets.append(offsets[-1] + len(line))
-    return offsets, records
+    return offsets, tallies
 
 
 def plan_resume(out_dir: Path, settings: dict[str, Any], names: list[str]) -> ResumePoint:
@@ -747,8 +762,8 @@ def plan_resume(out_dir: Path, settings: dict[str, Any], names: list[str]) -> Re
         if recorded.get(key) != value:
             raise UsageError(f"--resume: setting {key!r} differs from the run in {out_dir} "
                              f"({recorded.get(key)!r} there, {value!r} now); use the same settings or --overwrite")
-    offsets, records = scan_poses(out_dir / POSES_FILE, names)
-    keep = len(records)
+    offsets, tallies = scan_poses(out_dir / POSES_FILE, names)
+    keep = len(tallies)
     if settings["memory_mode"] == "update" and keep:
         # The checkpoint follows its line; a kill between the two leaves it one line behind: redo that frame.
         checkpoint_lines = MemoryCheckpoint.read_lines(out_dir / MEMORY_STATE_FILE)
@@ -756,7 +771,7 @@ def plan_resume(out_dir: Path, settings: dict[str, Any], names: list[str]) -> Re
             raise UsageError(f"--resume: {out_dir / MEMORY_STATE_FILE} belongs to {checkpoint_lines} lines but "
                              f"{POSES_FILE} has {keep}; use --overwrite")
         keep = checkpoint_lines
-    return ResumePoint(keep, offsets[keep], records[:keep])
+    return ResumePoint(keep, offsets[keep], tallies[:keep])
 
 
 def plan_output(out_dir: Path, args: argparse.Namespace, settings: dict[str, Any], names: list[str],
@@ -930,8 +945,8 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
         checkpoint.commit(first)
     runner = Runner(session, source, out_dir, vis=args.vis, seed=args.seed, append=resume is not None,
                     checkpoint=checkpoint, signals=signals)
-    for record in resume.records if resume is not None else []:
-        runner.count(record)
+    for tally in resume.tallies if resume is not None else []:
+        runner.count(tally)
 
     # 4. The frames.
     progress = None
@@ -965,21 +980,27 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
               file=sys.stderr)
 
     # 5. The bank (as of the last complete line) and the summary.
+    save_memory_error = None
     if args.save_memory:
         bank = checkpoint.committed if checkpoint is not None else session.bank
-        bank.save(args.save_memory)
+        try:
+            bank.save(args.save_memory)
+        except OSError as exc:  # e.g. the disk filled up: say so, and still write the summary
+            save_memory_error = f"--save-memory {args.save_memory}: {exc.strerror or exc}"
+            print(f"mempose-run: {save_memory_error}", file=sys.stderr)
     summary = runner.summary(time.perf_counter() - start)
     summary.update(interrupted=interrupted is not None, model=str(args.model), memory_mode=session.memory_mode,
                    precision=session.precision, verification=verification_status(session),
                    allow_unverified=bool(args.allow_unverified), max_batch=args.max_batch,
-                   resumed_after_lines=first, saved_memory=args.save_memory)
+                   resumed_after_lines=first, saved_memory=None if save_memory_error else args.save_memory,
+                   save_memory_error=save_memory_error)
     atomic_write_bytes(out_dir / SUMMARY_FILE, strict_json(summary, indent=2).encode())
     print(f"frames {summary['frames']} (failed {summary['frames_failed']}), objects {summary['objects']} "
           f"(failed {summary['objects_failed']}), {summary['fps']:.2f} FPS")
     print("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in summary["median_ms"].items() if v is not None))
     if interrupted is not None:
         return interrupted.exit_code
-    return 0 if summary["frames_failed"] == 0 else 1
+    return 0 if summary["frames_failed"] == 0 and save_memory_error is None else 1
 
 
 if __name__ == "__main__":
