@@ -146,9 +146,9 @@ def test_overwrite_replaces_a_model_dir(old_model, tmp_path, capsys):
     old_manifest["files"]["encoder.int8.onnx"] = {"sha256": "0" * 64, "bytes": 3}
     (target / "manifest.json").write_text(json.dumps(old_manifest))
     second = save_tiny(tmp_path / "second.pt", seed=1)
-    sigterm_before = signal.getsignal(signal.SIGTERM)
+    handlers_before = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
     assert export_main([str(second), "-o", str(target), "--no-verify", "--overwrite"]) == 0
-    assert signal.getsignal(signal.SIGTERM) is sigterm_before  # the export's handler is gone again
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers_before  # ours are gone
     assert not (target / "encoder.int8.onnx").exists()
     manifest = load_manifest(target, allow_unverified=True).data
     assert manifest["status"] == "complete" and manifest["verification"] is None

@@ -15,8 +15,8 @@ export works, the staged ``manifest.json`` says ``"status": "staging"`` (``load_
 after verification and int8 it is written once more with ``"status": "complete"``, and only then is the
 model swapped in: the old directory is renamed to ``staging/previous``, the staged one to the target,
 and the staging directory (with the old model) is removed after that. A failure, Ctrl-C or SIGTERM
-(which raises ``SystemExit(143)`` during the export) removes the staging directory and puts a
-half-swapped old model back. What a SIGKILL leaves is hidden, has no complete manifest, and is removed
+(:class:`InterruptGuard`: SIGTERM raises ``SystemExit(143)`` during the export) removes the staging
+directory and puts a half-swapped old model back. What a SIGKILL leaves is hidden, has no complete manifest, and is removed
 by the next export to the same target (only directories with this prefix and our marker, written by a
 process that no longer runs).
 """
@@ -36,7 +36,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import onnx
@@ -370,7 +370,8 @@ def check_output_dir(checkpoint: Path, target: Path, overwrite: bool) -> Path:
         raise OutputDirRefused(f"{target}: is a symbolic link; give the model directory itself")
     resolved = target.resolve()
     real_checkpoint = checkpoint.resolve()
-    if resolved == real_checkpoint or resolved in real_checkpoint.parents:
+    # (a missing checkpoint is reported by read_checkpoint, which runs next)
+    if checkpoint.exists() and (resolved == real_checkpoint or resolved in real_checkpoint.parents):
         raise OutputDirRefused(f"{target}: the checkpoint {checkpoint} lies there; choose an output directory "
                                f"that does not contain it")
     if not resolved.exists():
@@ -410,9 +411,13 @@ def check_output_dir(checkpoint: Path, target: Path, overwrite: bool) -> Path:
 def make_staging_dir(target: Path) -> Path:
     """A new hidden staging directory beside ``target`` with its marker and an empty ``model/``."""
     staging = Path(tempfile.mkdtemp(prefix=staging_prefix(target), dir=target.parent))
-    marker = {"tool": MARKER_TOOL, "target": target.name, "pid": os.getpid(), "host": socket.gethostname()}
-    (staging / STAGING_MARKER).write_text(json.dumps(marker) + "\n")
-    (staging / STAGED_MODEL).mkdir()  # umask applies: a normal folder once moved (mkdtemp's is private)
+    try:
+        marker = {"tool": MARKER_TOOL, "target": target.name, "pid": os.getpid(), "host": socket.gethostname()}
+        (staging / STAGING_MARKER).write_text(json.dumps(marker) + "\n")
+        (staging / STAGED_MODEL).mkdir()  # umask applies: a normal folder once moved (mkdtemp's is private)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return staging
 
 
@@ -484,24 +489,55 @@ def swap_in(staging: Path, target: Path) -> None:
     fsync_directory(target.parent)
 
 
-@contextlib.contextmanager
-def sigterm_raises():
-    """SIGTERM raises ``SystemExit(143)`` inside the block, so cleanup runs as it does on Ctrl-C.
+class InterruptGuard:
+    """SIGINT and SIGTERM during the export: raise, so that the staging directory is removed.
 
-    Only in the main thread (the only one Python delivers signals to); the previous handler comes back.
+    SIGINT raises ``KeyboardInterrupt``, SIGTERM ``SystemExit(143)``. Each is also remembered:
+    :meth:`check` (called between the export's steps) raises it again when a library swallowed the
+    first exception (torch's C++ exporter calls back into Python and may drop it), and inside
+    :meth:`held` signals only wait, raising once the block is done (steps that must not stop
+    half-way). Main thread only (where Python runs handlers); a signal the caller ignores stays
+    ignored; the previous handlers come back on exit.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
 
-    def raise_exit(signum, _frame):
-        raise SystemExit(128 + signum)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    previous = signal.signal(signal.SIGTERM, raise_exit)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self.holding = False
+        self.previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "InterruptGuard":
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self.previous[signum] = signal.signal(signum, self._received)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+
+    def _received(self, signum: int, _frame) -> None:
+        if self.received is None:
+            self.received = signum
+        if not self.holding:
+            self.check()
+
+    def check(self) -> None:
+        if self.received == signal.SIGINT:
+            raise KeyboardInterrupt
+        if self.received is not None:
+            raise SystemExit(128 + self.received)
+
+    @contextlib.contextmanager
+    def held(self):
+        self.holding = True
+        try:
+            yield
+        finally:
+            self.holding = False
+        self.check()
 
 
 def export_model(
@@ -533,12 +569,15 @@ def export_model(
     model = MemPose.from_checkpoint(checkpoint)
     target.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(target, log)
-    with sigterm_raises():
-        staging = make_staging_dir(target)
+    staging = None
+    with InterruptGuard() as interrupts:
         try:
+            with interrupts.held():  # a signal now would leave a staging directory nobody removes
+                staging = make_staging_dir(target)
             staged = staging / STAGED_MODEL
             log(f"exporting {checkpoint} (preset {model.config.preset}) to {target}")
             files = export_graphs(model, staged, opset)
+            interrupts.check()
             if model.memory is not None:
                 export_bank(model, staged / BANK_NAME)
             data = manifest_data(model, files, checkpoint, opset,
@@ -547,6 +586,7 @@ def export_model(
             diffs: dict[str, float] = {}
             verified = None
             if verify:
+                interrupts.check()
                 log("verifying onnxruntime + NumPy bank against torch (frozen and updating memory):")
                 diffs = verify_export(model, staged, frames=verify_frames, log=log)
                 verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
@@ -556,13 +596,17 @@ def export_model(
             if (int8 or int8_force) and verified is False:
                 log("int8: skipped, the fp32 graphs failed their verification")
             elif int8 or int8_force:
+                interrupts.check()
                 log("quantizing to int8 (dynamic, QInt8 per-channel weights) and checking it against fp32:")
                 int8_report = quantize_model_dir(staged, objects=int8_objects, force=int8_force, log=log)
+            interrupts.check()
             data = write_final_manifest(staged)
             check_output_dir(checkpoint, requested, overwrite)  # again: the folder may have changed meanwhile
-            swap_in(staging, target)
+            with interrupts.held():
+                swap_in(staging, target)
         finally:
-            discard_staging_dir(staging, target)
+            if staging is not None:
+                discard_staging_dir(staging, target)
     sizes = {name: (target / name).stat().st_size for name in [*data["files"], MANIFEST_NAME]}
     report = ExportReport(target, time.perf_counter() - start, sizes, diffs, verified, int8_report)
     for name, size in sizes.items():
