@@ -69,6 +69,7 @@ from mempose.runtime.session import PoseSession
 CONTENDERS = {"onnx_fp32": "onnxruntime fp32", "onnx_int8": "onnxruntime int8",
               "openvino_fp32": "OpenVINO fp32", "openvino_bf16": "OpenVINO bf16 backbone"}
 PAUSE_S = 0.05  # lets onnxruntime's spinning pool threads go idle before the next contender
+UNVERIFIED = {"allow_unverified": True}  # the benchmark exports with verify=False: speed, not accuracy
 
 
 def _timed(fn) -> float:
@@ -110,7 +111,7 @@ def first_pose_seconds(model_dir: Path, threads: int | None, sample: dict[str, n
     code = (
         "import numpy as np, sys\n"
         "from mempose.runtime.session import PoseSession\n"
-        f"s = PoseSession({str(model_dir)!r}, threads={threads!r}, **{session_kwargs!r})\n"
+        f"s = PoseSession({str(model_dir)!r}, threads={threads!r}, **{ {**UNVERIFIED, **session_kwargs}!r})\n"
         f"d = np.load({str(arrays)!r})\n"
         "s.predict(d['rgb'], d['points'], d['choose_idx'], d['category'])\n"
         "print('pose', flush=True)\n"
@@ -218,14 +219,15 @@ def main(argv: list[str] | None = None) -> int:
     objects = synthetic_objects(data_dir, max(6, args.frames), cfg.num_points, cfg.image_size, list(cfg.categories))
     batches = batches_of(objects, args.objects, args.frames + 2)
 
-    sessions: dict[str, PoseSession] = {"onnx_fp32": PoseSession(report.out_dir, threads=args.threads)}
+    sessions: dict[str, PoseSession] = {"onnx_fp32": PoseSession(report.out_dir, threads=args.threads, **UNVERIFIED)}
     if args.int8:
-        sessions["onnx_int8"] = PoseSession(report.out_dir, threads=args.threads, precision="int8")
+        sessions["onnx_int8"] = PoseSession(report.out_dir, threads=args.threads, precision="int8", **UNVERIFIED)
     if args.openvino:
         try:
-            sessions["openvino_fp32"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino")
+            sessions["openvino_fp32"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino",
+                                                    **UNVERIFIED)
             sessions["openvino_bf16"] = PoseSession(report.out_dir, threads=args.threads, backend="openvino",
-                                                    precision="bf16")
+                                                    precision="bf16", **UNVERIFIED)
         except ImportError as exc:
             print(f"OpenVINO not measured: {exc}")
 
@@ -250,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     k = args.objects
     fp32 = sessions["onnx_fp32"]
     frame_s, frame_stages, counts = whole_frames(fp32, data_dir, work / "run", args.frames)
-    update_session = PoseSession(report.out_dir, threads=args.threads, memory_mode="update")
+    update_session = PoseSession(report.out_dir, threads=args.threads, memory_mode="update", **UNVERIFIED)
     frame_s_upd, frame_stages_upd, _ = whole_frames(update_session, data_dir, work / "run_update", args.frames)
 
     feeds = {key: batches[0][key][:1] for key in ("rgb", "points", "choose_idx")}

@@ -51,6 +51,12 @@ def check_precision_backend(precision: str, backend: str) -> None:
                          "bf16 kernels)")
 
 
+def _check_count(name: str, value: object) -> None:
+    """``value`` must be None or an integer >= 1 (not a bool), else ValueError naming ``name``."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"{name} must be None or an integer >= 1, got {value!r}")
+
+
 @dataclass
 class PoseBatch:
     """Poses of a batch of B objects, camera frame, metres (column-vector rotation)."""
@@ -108,10 +114,8 @@ class PoseSession:
         allow_staging: bool = False,
         max_batch: int | None = DEFAULT_MAX_BATCH,
     ) -> None:
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-            raise ValueError(f"threads must be None or an integer >= 1, got {threads!r}")
-        if max_batch is not None and (isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1):
-            raise ValueError(f"max_batch must be None or an integer >= 1, got {max_batch!r}")
+        _check_count("threads", threads)
+        _check_count("max_batch", max_batch)
         if memory_mode not in ("frozen", "update"):
             raise ValueError(f"memory_mode must be 'frozen' or 'update', got {memory_mode!r}")
         if backend not in BACKENDS:
