@@ -93,6 +93,8 @@ def test_export_writes_valid_graphs_and_manifest(tiny_export):
     manifest = load_manifest(out)
     assert manifest.categories == list(model.config.categories)
     assert manifest.data["opset"] == 17 and manifest.data["verification"]["passed"] is True
+    assert manifest.data["status"] == "complete"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["ckpt", "ckpt.pt"]  # no staging directory left
     assert manifest.preprocessing["rgb_mean"] == [0.485, 0.456, 0.406]
     for name in ("encoder", "memory_read", "pose_head"):
         spec = manifest.graph(name)
