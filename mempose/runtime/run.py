@@ -58,6 +58,7 @@ import numpy as np
 from mempose.atomic import atomic_write, atomic_write_bytes
 from mempose.data.frames import (
     MAX_IMAGE_PIXELS,
+    SMALL_FILE_MAX_BYTES,
     Frame,
     FrameError,
     check_simple_layout,
@@ -92,6 +93,7 @@ SINGLE_OUTPUTS = (SUMMARY_FILE, SETTINGS_FILE, MEMORY_STATE_FILE, POSES_FILE, ER
 RESULTS_NAME = re.compile(r"results_(\d{6,})\.pkl")
 BANK_ARCHIVE_MEMBERS = {"bank.npy", "fill.npy", "fifo_ptr.npy", "metadata.npy"}  # MemoryBank.save's npz
 MAX_LINE_BYTES = 256 << 20  # a longer "line" of poses.jsonl is not one mempose-run wrote (memory bound)
+NPY_HEADER_MAX_BYTES = 4096  # above an array's data in a .npy member (128 bytes in practice)
 LOCK_INFO_BYTES = 4096
 LOCK_ATTEMPTS = 10  # x LOCK_RETRY_S: rides over another run's brief read-only probe of the lock
 LOCK_RETRY_S = 0.05
@@ -172,9 +174,17 @@ def parse_intrinsics(text: str) -> Intrinsics:
         raise UsageError(f"--intrinsics {text}: {exc}") from None
 
 
+def read_small_json(path: Path) -> Any:
+    """A small JSON file (camera, settings) without NaN / Infinity; ValueError above SMALL_FILE_MAX_BYTES."""
+    size = path.stat().st_size
+    if size > SMALL_FILE_MAX_BYTES:
+        raise ValueError(f"{size} bytes, above the {SMALL_FILE_MAX_BYTES} such a file may have")
+    return json.loads(path.read_text(), parse_constant=_reject_constant)
+
+
 def read_camera_file(path: str) -> Intrinsics:
     try:
-        data = json.loads(Path(path).read_text())
+        data = read_small_json(Path(path))
         return Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]))
     except FileNotFoundError:
         raise UsageError(f"{path}: camera file not found") from None
@@ -298,8 +308,8 @@ def open_source(images: str, layout: str, segmentation: str | None, intrinsics: 
             check_simple_layout(root, intrinsics)  # camera.json and labels.json apply to every frame
         seg: dict[str, Path] = {}
         if seg_results is not None:
-            # Map each frame to its results pickle (matched on trailing path components).
-            seg = {name: Path(path) for name, path in find_segmentation_results(segmentation, stems=names).items()}
+            # Each frame's results pickle (matched on trailing path components).
+            seg = {name: Path(path) for name in names if (path := seg_results.get(name)) is not None}
     except FrameError as exc:  # e.g. --layout simple on a NOCS folder, a segmentation pickle that is no dict
         raise UsageError(str(exc)) from None
     return FrameSource(root, layout, names, seg, intrinsics, max_pixels)
@@ -367,12 +377,14 @@ class MemoryCheckpoint:
     @staticmethod
     def read_lines(path: Path) -> int:
         """The line count a checkpoint belongs to (UsageError when it cannot be read)."""
-        return int(read_memory_state(path)[1]["lines"])
+        return int(read_memory_state(path, {"metadata": SMALL_FILE_MAX_BYTES})[1]["lines"])
 
     def restore(self) -> int:
         """Put the checkpoint's bank and generator into the session; returns its line count."""
-        arrays, meta = read_memory_state(self.path)
         bank = self.session.bank
+        state = bank.state()
+        limits = {key: array.nbytes + NPY_HEADER_MAX_BYTES for key, array in state.items()}
+        arrays, meta = read_memory_state(self.path, {**limits, "metadata": SMALL_FILE_MAX_BYTES})
         if arrays["bank"].shape != bank.shape or arrays["fill"].shape != (bank.num_categories,):
             raise UsageError(f"--resume: {self.path}: bank {arrays['bank'].shape} does not fit the model's {bank.shape}")
         if bank_checksum(arrays["bank"], arrays["fill"], arrays["fifo_ptr"]) != meta.get("sha256"):
@@ -393,11 +405,23 @@ def bank_like(bank: MemoryBank, state: dict[str, np.ndarray]) -> MemoryBank:
                       gumbel_scale=bank.gumbel_scale, topk=bank.topk, categories=bank.categories, mode=bank.mode)
 
 
-def read_memory_state(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def read_memory_state(path: Path, limits: dict[str, int]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The members named in ``limits`` of a checkpoint (``metadata`` always among them) and its metadata.
+
+    Each member's size is checked from the zip directory before it is read (at most its limit in
+    bytes), so a damaged or foreign file cannot make the resume read more than a bank's worth.
+    """
     try:
+        with zipfile.ZipFile(path) as archive:
+            sizes = {info.filename: info.file_size for info in archive.infolist()}
+        for key, limit in limits.items():
+            size = sizes.get(f"{key}.npy")
+            if size is None or size > limit:
+                raise ValueError(f"member {key}.npy is {'missing' if size is None else f'{size} bytes'}, "
+                                 f"a checkpoint's has at most {limit}")
         with np.load(path, allow_pickle=False) as archive:
-            arrays = {key: archive[key] for key in ("bank", "fill", "fifo_ptr", "metadata")}
-        meta = json.loads(str(arrays.pop("metadata")[()]))
+            arrays = {key: archive[key] for key in limits}
+        meta = json.loads(str(arrays.pop("metadata")[()]), parse_constant=_reject_constant)
         if not isinstance(meta, dict) or not isinstance(meta.get("lines"), int) or meta["lines"] < 0:
             raise ValueError("metadata has no line count")
     except FileNotFoundError:
@@ -696,7 +720,7 @@ def check_out_layout(out_dir: Path) -> None:
         path = out_dir / name
         if (path.exists() or path.is_symlink()) and (path.is_symlink() or not path.is_dir()):
             raise UsageError(f"{path}: exists and is not a folder; mempose-run writes its {name} there")
-    for name in SINGLE_OUTPUTS:
+    for name in (*SINGLE_OUTPUTS, LOCK_FILE):
         path = out_dir / name
         if (path.exists() or path.is_symlink()) and (path.is_symlink() or not path.is_file()):
             raise UsageError(f"{path}: exists and is not a regular file; mempose-run did not write it, move it away")
@@ -753,7 +777,7 @@ def plan_resume(out_dir: Path, settings: dict[str, Any], names: list[str]) -> Re
     if not settings_path.is_file():
         raise UsageError(f"--resume: {settings_path} not found: {out_dir} holds no run of mempose-run to continue")
     try:
-        recorded = json.loads(settings_path.read_text(), parse_constant=_reject_constant)
+        recorded = read_small_json(settings_path)
         if not isinstance(recorded, dict):
             raise ValueError("not a JSON object")
     except (OSError, UnicodeDecodeError, ValueError) as exc:
