@@ -407,7 +407,7 @@ def test_max_pixels_refuses_larger_frames_from_their_header(tiny_model_dir, fram
 
 # ---------------------------------------------------------------------------- a frame of 300 objects
 CROWD_OBJECTS = 300
-# Peak RSS of mempose-run on that frame with the tiny model, measured here (2 cores, onnxruntime 1.2x):
+# Peak RSS of mempose-run on that frame with the tiny model, measured here (2 cores, onnxruntime 1.32):
 # --max-batch 8: 1.15 GB, 16 (the default): 1.35 GB, 32: 1.75 GB, 64: 2.54 GB, all 300 at once: 5.06 GB.
 CROWD_RSS_BOUND_MB = 2000
 
