@@ -119,7 +119,7 @@ def test_chunked_encoder_gives_the_unchunked_poses_in_frozen_memory(warm_model):
     whole = PoseSession(model_dir, max_batch=None)
     assert whole.bank.warm()[objects["category"]].sum() not in (0, 23)  # reads run and are skipped
     want = predict(whole, objects)
-    for max_batch in (3, 5, DEFAULT_MAX_BATCH, 64):  # 16: runs of 12 and 11, never 16 + 7
+    for max_batch in (3, 5, DEFAULT_MAX_BATCH, 16, 64):  # 16: runs of 12 and 11, never 16 + 7
         assert_same_poses(predict(PoseSession(model_dir, max_batch=max_batch), objects), want,
                           f"max_batch {max_batch}")
     assert_close_poses(predict(PoseSession(model_dir, max_batch=1), objects), want, "max_batch 1")

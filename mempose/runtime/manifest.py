@@ -39,8 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from mempose import conventions
 from mempose.atomic import atomic_write_bytes
-from mempose.memory_bank import MEMORY_STRATEGIES
+from mempose.conventions import MEMORY_MODES, MEMORY_STRATEGIES, RGB_MEAN, RGB_STD  # noqa: F401 (RGB_*: re-exported)
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "mempose-model"
@@ -57,12 +58,9 @@ MAX_MANIFEST_BYTES = 16 << 20  # an export's manifest: ~8 KB (~30 KB with --int8
 ORT_TENSOR_TYPES = {"float32": "tensor(float)", "int64": "tensor(int64)"}
 BATCH_AXIS = "batch"  # the manifest's name of the dynamic axis
 
-# ImageNet normalisation of the RGB crop (AG-Pose, DINOv2).
-RGB_MEAN = (0.485, 0.456, 0.406)
-RGB_STD = (0.229, 0.224, 0.225)
-# REAL275 intrinsics (fx, fy, cx, cy) for 640x480 frames; CAMERA25 in CAMERA_INTRINSICS.
-REAL275_INTRINSICS = {"fx": 591.0125, "fy": 590.16775, "cx": 322.525, "cy": 244.11084}
-CAMERA_INTRINSICS = {"fx": 577.5, "fy": 577.5, "cx": 319.5, "cy": 239.5}
+# The manifest's JSON form of the NOCS cameras (mempose.conventions); RGB_MEAN / RGB_STD are re-exported.
+REAL275_INTRINSICS = conventions.REAL275_INTRINSICS.to_dict()
+CAMERA_INTRINSICS = conventions.CAMERA25_INTRINSICS.to_dict()
 
 # What the runtime reads from the graphs by name (PoseSession unpacks pose_head's outputs in order).
 ENCODER_OUTPUTS = ("global_feats", "keypoints", "centroid")  # plus mem_entry with memory
@@ -257,8 +255,8 @@ def tensor_list() -> Check:
     return check
 
 
-_INTRINSICS = record({"fx": number(positive=True), "fy": number(positive=True), "cx": number(minimum=0),
-                      "cy": number(minimum=0)})
+# as mempose.conventions.Intrinsics requires: positive focal lengths, a finite principal point
+_INTRINSICS = record({"fx": number(positive=True), "fy": number(positive=True), "cx": number(), "cy": number()})
 _GRAPH = record({"file": file_name(), "inputs": tensor_list(), "outputs": tensor_list()})
 
 MANIFEST_SCHEMA: Check = record(
@@ -298,7 +296,7 @@ MANIFEST_SCHEMA: Check = record(
             "strategy": nullable(text(MEMORY_STRATEGIES)),
             "gumbel_scale": nullable(number(minimum=0)),
             "topk": nullable(integer(1)),
-            "default_mode": text(("frozen", "update")),
+            "default_mode": text(MEMORY_MODES),
         }),
         "opset": integer(1),
         "versions": mapping(text()),

@@ -11,14 +11,29 @@ preprocessed: crop, points, chosen pixels) exactly as ``MemPose.forward`` does i
 
 Objects whose category buffer is not yet full skip the read (F_aug = F_global), as in torch.
 
-Each graph runs in chunks of at most ``max_batch`` objects: activations grow with the batch (a frame
-of 300 objects in one run peaked at 5.3-8.9 GB with the tiny model), while the outputs are small per
-object. Every graph computes each object on its own, so the concatenated chunks are the batch's
-outputs. The memory update runs on the whole batch in batch order between the encoder and the read,
+Each graph runs in chunks of at most ``max_batch`` objects: activations grow with the batch, while
+the outputs are small per object. Every graph computes each object on its own, so the concatenated
+chunks are the batch's outputs. The memory update runs on the whole batch in batch order between the encoder and the read,
 as before, so every read sees the bank after the whole batch's updates, chunked or not. Measured
 (tiny, onnxruntime 1.32): chunks of 2 or more objects give the unchunked outputs bit for bit; a run
 of one object differs by up to 4e-7 in the encoder's outputs (onnxruntime's kernels for a batch of
 one), which equal chunks avoid for max_batch >= 3.
+
+``predict`` of 300 objects (tiny, random weights, warm bank, random inputs; 2 onnxruntime threads on
+this 2-core EPYC, shared with other jobs, load 0.6-2.1): peak RSS of a fresh process (VmHWM, reset
+before the predict; the session and the inputs alone are 297 MB), and ms per object, median of 3-4
+runs alternating between the settings in one process (wall clock; CPU time of the process)::
+
+    max_batch   peak RSS MB   wall ms/object   CPU ms/object
+    4               414          25.5             39.6
+    8               527          25.1-25.8        40.6-41.0
+    16              765          26.9-28.1        45.0-47.0
+    32             1124          27.3             46.5
+    64             1923          27.9             48.3
+    None           4902          37.6             67.2
+
+Hence ``DEFAULT_MAX_BATCH = 8``: as fast as 4, faster than every larger setting here, and half the
+memory growth of 16.
 """
 from __future__ import annotations
 
@@ -41,7 +56,7 @@ from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "int8", "bf16")
-DEFAULT_MAX_BATCH = 16  # objects per graph run; see max_batch in PoseSession
+DEFAULT_MAX_BATCH = 8  # objects per graph run: the fastest and among the leanest (module doc's table)
 
 
 def check_precision_backend(precision: str, backend: str) -> None:
