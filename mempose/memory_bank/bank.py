@@ -441,7 +441,7 @@ class MemoryBank:
             # A file object, not a name: np.savez would append ".npz" to a name.
             np.savez(handle, bank=self._bank, fill=self._fill, fifo_ptr=self._fifo_ptr, metadata=np.array(meta_json))
 
-        atomic_write(path, write)
+        atomic_write(path, write, clean_stale=True)  # a killed earlier save's temp file goes too
 
     @classmethod
     def load(

@@ -44,41 +44,10 @@ WEIGHTS_ONLY_REFUSAL = "Weights only load failed"
 REFUSED_GLOBAL = re.compile(r"unsupported GLOBAL (\S+)")
 
 
-def stale_temp_pattern(path: Path) -> re.Pattern[str]:
-    """Names of :func:`mempose.atomic.atomic_write`'s temporary files for ``path``.
-
-    Exactly ``mkstemp(prefix=f".{name}.", suffix=".tmp")``: the prefix, 8 characters of tempfile's
-    alphabet, the suffix.
-    """
-    return re.compile(re.escape(f".{path.name}.") + r"[a-z0-9_]{8}" + re.escape(".tmp"))
-
-
-def remove_stale_temps(path: str | os.PathLike) -> list[Path]:
-    """Remove the temporary files that killed atomic writes of ``path`` left; returns what was removed.
-
-    Only regular files whose names match :func:`stale_temp_pattern` exactly. Saves of one checkpoint
-    are not run concurrently (the trainer's rank 0 saves), so such a file is never a live write.
-    """
-    path = Path(path)
-    if not path.parent.is_dir():
-        return []
-    pattern = stale_temp_pattern(path)
-    removed = []
-    with os.scandir(path.parent) as entries:
-        for entry in entries:
-            if pattern.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
-                try:
-                    os.unlink(entry.path)
-                except FileNotFoundError:
-                    continue
-                removed.append(Path(entry.path))
-    return removed
-
-
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` through :func:`mempose.atomic.atomic_write` (temporary file, fsync, rename)."""
-    remove_stale_temps(path)
-    atomic_write(path, lambda handle: torch.save(obj, handle))
+    """``torch.save`` through :func:`mempose.atomic.atomic_write` (temporary file, fsync, rename); the
+    temporary files of killed earlier saves of ``path`` are removed first."""
+    atomic_write(path, lambda handle: torch.save(obj, handle), clean_stale=True)
 
 
 def load_error_reason(exc: Exception) -> str:
