@@ -86,12 +86,14 @@ def add_version(parser: argparse.ArgumentParser) -> None:
                         help="print the command name and mempose version, then exit")
 
 
-def add_output_flags(parser: argparse.ArgumentParser) -> None:
-    """``--quiet`` and ``--no-progress`` (read them with :func:`progress_enabled`)."""
+def add_output_flags(parser: argparse.ArgumentParser, progress: bool = True) -> None:
+    """``--quiet`` and, for a command that draws a bar (``progress``), ``--no-progress``; read them with
+    :func:`progress_enabled`."""
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="print only the result line and errors (no progress bar, no log lines)")
-    parser.add_argument("--no-progress", action="store_true",
-                        help="never draw the progress bar (it is drawn only when stderr is a terminal)")
+    if progress:
+        parser.add_argument("--no-progress", action="store_true",
+                            help="never draw the progress bar (it is drawn only when stderr is a terminal)")
 
 
 def progress_enabled(args: argparse.Namespace, stream: TextIO | None = None) -> bool:
