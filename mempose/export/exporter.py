@@ -43,6 +43,7 @@ import onnx
 import torch
 
 import mempose
+from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
 from mempose.atomic import fsync_directory
 from mempose.export.quantize import (DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir,
@@ -57,6 +58,7 @@ from mempose.runtime.manifest import (
     MANIFEST_NAME,
     MANIFEST_VERSION,
     MAX_MANIFEST_BYTES,
+    POSE_HEAD_OUTPUTS,
     REAL275_INTRINSICS,
     RGB_MEAN,
     RGB_STD,
@@ -69,7 +71,6 @@ from mempose.runtime.session import PoseSession
 DEFAULT_OPSET = 17
 VERIFY_TOLERANCE = 1e-4
 STANDARD_DOMAINS = ("", "ai.onnx")
-POSE_OUTPUTS = ("rotation", "translation", "size", "kpt_nocs")
 
 # The staging directory beside the target (module doc): .<name>.mempose-staging-XXXXXXXX/
 STAGING_INFIX = ".mempose-staging-"
@@ -264,7 +265,8 @@ def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset
             "default_intrinsics": dict(REAL275_INTRINSICS),
             "camera_intrinsics": dict(CAMERA_INTRINSICS),
             "fps_npoints": list(cfg.sa_npoints),
-            "min_valid_points": 16,
+            "min_valid_points": DEFAULT_MIN_VALID_POINTS,
+            "max_depth": DEFAULT_MAX_DEPTH,  # metres: the hole filling's limit, farther depth is dropped
         },
         "graphs": {
             name: {"file": files[name], "inputs": [t.to_dict() for t in specs[name][0]],
@@ -314,7 +316,7 @@ def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2
                                   noise=None if noise is None else torch.from_numpy(noise))
             got = session.predict(inputs["rgb"], inputs["points"], inputs["choose_idx"], inputs["category"],
                                   fps_idx=fps, noise=noise)
-            for key in POSE_OUTPUTS:
+            for key in POSE_HEAD_OUTPUTS:
                 diff = float(np.abs(getattr(got, key) - ref[key].numpy()).max())
                 diffs[f"{mode}/{key}"] = max(diffs.get(f"{mode}/{key}", 0.0), diff)
             if torch_model.memory is not None:

@@ -285,6 +285,7 @@ MANIFEST_SCHEMA: Check = record(
             "camera_intrinsics": _INTRINSICS,
             "fps_npoints": list_of(integer(1), nonempty=True),
             "min_valid_points": integer(1),
+            "max_depth": number(positive=True),
         }),
         "graphs": record({name: _GRAPH for name in GRAPH_NAMES}),
         "encoder_image_features": nullable(text()),

@@ -9,8 +9,8 @@ It hides what the network needs: the model directory's manifest is the preproces
 size, N points, RGB mean/std, FPS levels, minimum valid points, depth limit, categories), so a model
 exported with other values runs with its own. Per call: depth to metres, IP-Basic hole filling once per
 frame, per object AG-Pose's square crop, masked back-projection and point sampling, then one batch
-through :class:`~mempose.runtime.session.PoseSession` (FPS chain, encoder in chunks of ``max_batch``,
-memory, memory read, pose head). torch is never imported.
+through :class:`~mempose.runtime.session.PoseSession` (FPS chain, the three graphs in chunks of
+``max_batch`` objects, memory, memory read, pose head). torch is never imported.
 
 Seed rule: the point sampling of a call draws from ``np.random.default_rng(seed)`` when ``seed`` is
 given (an int or a tuple of ints), else from the predictor's own generator, seeded once at construction
@@ -33,7 +33,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from mempose.conventions import DEFAULT_MAX_DEPTH, Intrinsics, MemoryMode
+from mempose.conventions import Intrinsics, MemoryMode
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
@@ -115,7 +115,7 @@ class Predictor:
             ``bf16``; ``onnxruntime`` / ``openvino``).
         threads: intra-op threads per graph (None: one per physical core). Sessions get their own
             non-spinning pools, so other onnxruntime sessions of the process keep working.
-        max_batch: most objects per encoder run (memory stays bounded; poses do not change).
+        max_batch: most objects per graph run (memory stays bounded; poses do not change).
         memory_bank: a bank file to start from instead of the model's own (e.g. one written by
             :meth:`save_memory` or ``mempose-run --save-memory``); its checksum, shape, strategy and
             categories are checked against the model.
@@ -151,7 +151,7 @@ class Predictor:
         self.rgb_mean = tuple(float(v) for v in prep["rgb_mean"])
         self.rgb_std = tuple(float(v) for v in prep["rgb_std"])
         self.min_valid_points = int(prep["min_valid_points"])
-        self.max_depth = float(max_depth if max_depth is not None else prep.get("max_depth", DEFAULT_MAX_DEPTH))
+        self.max_depth = float(max_depth if max_depth is not None else prep["max_depth"])
         self.memory_bank_path: Path | None = None
         if memory_bank is not None:
             self._load_bank(Path(memory_bank))
