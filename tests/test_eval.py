@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mempose.eval import cli
-from mempose.eval.iou import box_corners, iou_3d, pairwise_iou_3d, y_rotations
+from mempose.eval.iou import box_corners_nocs_order, iou_3d, pairwise_iou_3d, y_rotations
 from mempose.eval.metrics import (
     SYNSET_NAMES,
     ResultFormatError,
@@ -380,7 +380,7 @@ def test_y_rotations_are_rotations_and_start_at_identity():
 
 def test_box_corners_by_hand():
     rt = make_rt(rot_z(90), (1.0, 2.0, 3.0), scale=2.0)
-    corners = box_corners(rt, np.array([1.0, 0.5, 0.25]))
+    corners = box_corners_nocs_order(rt, np.array([1.0, 0.5, 0.25]))
     # corner 0 = (+0.5, +0.25, +0.125) -> 2 * Rz(90) = (-0.5, 1.0, 0.25) -> + t
     np.testing.assert_allclose(corners[0], [0.5, 3.0, 3.25], atol=1e-12)
     assert corners.shape == (8, 3)

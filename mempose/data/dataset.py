@@ -28,9 +28,18 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+# SYMMETRIC_CATEGORIES: the categories whose rotation about the object y-axis is free (AG-Pose sym_ids
+# 0, 1, 3), re-exported. The mug is never canonicalised in training, whatever its handle visibility.
+from mempose.conventions import (
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_MIN_VALID_POINTS,
+    DEFAULT_NUM_POINTS,
+    NOCS_CATEGORIES,
+    SYMMETRIC_CATEGORIES,
+    Intrinsics,
+)
 from mempose.data.frames import Frame, FrameError, find_nocs_frames, read_nocs_coord, read_nocs_frame
-from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs, normalise_rgb, prepare_depth
-from mempose.model.config import NOCS_CATEGORIES
+from mempose.data.preprocess import InstanceError, instance_inputs, normalise_rgb, prepare_depth
 
 __all__ = [
     "SYMMETRIC_CATEGORIES",
@@ -42,9 +51,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-# Categories whose rotation about the object y-axis is free (AG-Pose sym_ids 0, 1, 3). The mug is
-# never canonicalised in training, whatever its handle visibility.
-SYMMETRIC_CATEGORIES: tuple[str, ...] = ("bottle", "bowl", "can")
 # Categories whose _coord.png may be in another NOCS frame than the label: REAL275 / CAMERA25 mug
 # labels (DPDN / SPD) are re-centred on the body axis and rescaled, their coord maps are not.
 COORD_FRAME_FIT_CATEGORIES: tuple[str, ...] = ("mug",)
@@ -258,14 +264,14 @@ class NocsTrainDataset(Dataset):
     def __init__(
         self,
         roots: Sequence[str | os.PathLike] | str | os.PathLike,
-        num_points: int = 1024,
-        image_size: int = 224,
+        num_points: int = DEFAULT_NUM_POINTS,
+        image_size: int = DEFAULT_IMAGE_SIZE,
         augment: bool = True,
         seed: int = 0,
         *,
         intrinsics: Intrinsics | Sequence[Intrinsics] | None = None,
         inlier_threshold: float = 0.1,
-        min_points: int = 16,
+        min_points: int = DEFAULT_MIN_VALID_POINTS,
         fill_holes: bool = True,
         categories: Sequence[str] = NOCS_CATEGORIES,
     ) -> None:

@@ -55,6 +55,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from mempose.conventions import NOCS_CATEGORIES, NOCS_CLASS_IDS, SYMMETRIC_CATEGORIES
+
 __all__ = [
     "CATEGORIES",
     "CATEGORY_TO_CLASS_ID",
@@ -74,11 +76,10 @@ __all__ = [
     "normalize_to_nocs",
 ]
 
-#: Network category order; NOCS class_id = index + 1.
-CATEGORIES: Tuple[str, ...] = ("bottle", "bowl", "camera", "can", "laptop", "mug")
-CATEGORY_TO_CLASS_ID: Dict[str, int] = {name: i + 1 for i, name in enumerate(CATEGORIES)}
-#: Categories whose geometry is rotation-symmetric about y.
-SYMMETRIC_CATEGORIES: Tuple[str, ...] = ("bottle", "bowl", "can")
+#: The NOCS categories in their class-id order (class_id = index + 1), and the ones whose geometry is
+#: rotation-symmetric about y (SYMMETRIC_CATEGORIES, re-exported): both from mempose.conventions.
+CATEGORIES: Tuple[str, ...] = NOCS_CATEGORIES
+CATEGORY_TO_CLASS_ID: Dict[str, int] = NOCS_CLASS_IDS
 #: Part names per category; ``part_ids`` index into these.
 PART_NAMES: Dict[str, Tuple[str, ...]] = {
     "bottle": ("body", "label", "cap"),

@@ -40,7 +40,7 @@ __all__ = [
     "CORNER_SIGNS",
     "IOU_VARIANTS",
     "NUM_SYMMETRY_ROTATIONS",
-    "box_corners",
+    "box_corners_nocs_order",
     "interval_box_iou",
     "interval_boxes",
     "iou_3d",
@@ -75,8 +75,9 @@ def _check_variant(variant: str) -> str:
     return variant
 
 
-def box_corners(rts: np.ndarray, scales: np.ndarray) -> np.ndarray:
-    """Camera-frame corners of boxes ``(+-sx/2, +-sy/2, +-sz/2)`` mapped by ``rts``.
+def box_corners_nocs_order(rts: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """Camera-frame corners of boxes ``(+-sx/2, +-sy/2, +-sz/2)`` mapped by ``rts``, in the NOCS
+    evaluator's corner order (:data:`CORNER_SIGNS`; ``runtime.visualize`` draws boxes from (R, t, size)).
 
     Args:
         rts: (..., 4, 4) object -> camera transforms (column vectors).
@@ -98,7 +99,7 @@ def interval_boxes(corners: np.ndarray, variant: str = "original") -> tuple[np.n
     """Lower and upper ends of the interval box the chosen IoU variant builds from corners.
 
     Args:
-        corners: (..., 8, 3) camera-frame corners (:func:`box_corners`).
+        corners: (..., 8, 3) camera-frame corners (:func:`box_corners_nocs_order`).
         variant: ``"original"``: per corner over its 3 coordinates -> (..., 8) each;
             ``"corrected"``: per coordinate over the 8 corners -> (..., 3) each.
 
@@ -188,11 +189,11 @@ def pairwise_iou_3d(
     if num_pred == 0 or num_gt == 0:
         return np.zeros((num_pred, num_gt), dtype=np.float32)
 
-    gt_lower, gt_upper = interval_boxes(box_corners(gt_rts, gt_scales), variant)  # (G, K)
+    gt_lower, gt_upper = interval_boxes(box_corners_nocs_order(gt_rts, gt_scales), variant)  # (G, K)
     # Only pay for the rotation search when some GT needs it.
     rotations = y_rotations(num_rotations) if gt_symmetric.any() else np.eye(4)[None]
     rotated_rts = pred_rts[:, None] @ rotations[None]  # (P, R, 4, 4); R = 1 or num_rotations
-    pred_lower, pred_upper = interval_boxes(box_corners(rotated_rts, pred_scales[:, None]), variant)
+    pred_lower, pred_upper = interval_boxes(box_corners_nocs_order(rotated_rts, pred_scales[:, None]), variant)
     ious = interval_box_iou(
         pred_lower[:, :, None], pred_upper[:, :, None], gt_lower[None, None], gt_upper[None, None]
     )  # (P, R, G)

@@ -23,6 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from mempose.conventions import NOCS_CATEGORIES, SYMMETRIC_CATEGORIES
 from mempose.eval.iou import IOU_VARIANTS, NUM_SYMMETRY_ROTATIONS, pairwise_iou_3d
 
 __all__ = [
@@ -47,7 +48,7 @@ __all__ = [
 ]
 
 #: Class names of the 6-class NOCS setup; index = class id.
-SYNSET_NAMES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
+SYNSET_NAMES: tuple[str, ...] = ("BG",) + NOCS_CATEGORIES
 
 #: AG-Pose / DPDN threshold lists. The evaluator appends 360 degrees and 100 cm.
 IOU_THRESHOLDS = (0.10, 0.25, 0.50, 0.75)
@@ -57,9 +58,9 @@ SHIFT_THRESHOLDS = (2, 5)
 IOU_POSE_THRESHOLD = 0.1
 
 #: Classes symmetric about the object y axis (mug too when its GT handle is not visible).
-Y_SYMMETRIC_CLASSES = ("bottle", "bowl", "can")
+Y_SYMMETRIC_CLASSES: tuple[str, ...] = SYMMETRIC_CATEGORIES
 #: The corrected (CATRE) IoU adds ``glass`` (HouseCat6D) and never treats mugs as symmetric.
-Y_SYMMETRIC_CLASSES_CORRECTED = ("bottle", "bowl", "can", "glass")
+Y_SYMMETRIC_CLASSES_CORRECTED: tuple[str, ...] = SYMMETRIC_CATEGORIES + ("glass",)
 #: NOCS's 180-degrees-about-y branch of the rotation error; absent from the 6-class setup.
 FLIP_SYMMETRIC_CLASSES = ("phone", "eggbox", "glue")
 

@@ -53,6 +53,8 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from mempose.atomic import atomic_write
+# Re-exported: callers of the bank take its strategies, modes and Gumbel clip from here or conventions.
+from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES
 
 __all__ = [
     "FORMAT_VERSION",
@@ -69,12 +71,7 @@ __all__ = [
     "read_bank_archive",
 ]
 
-MEMORY_STRATEGIES: Tuple[str, ...] = ("merge", "merge_gumbel", "merge_topk", "fifo")
-MEMORY_MODES: Tuple[str, ...] = ("frozen", "update")
 FORMAT_VERSION = 1
-
-# Same clip as the torch side: keeps -log(-log(u)) finite in float64 for u drawn in float32.
-GUMBEL_EPS = 1e-12
 
 PathLike = Union[str, "os.PathLike[str]"]
 CategoryIndex = Union[int, np.integer, np.ndarray, Sequence[int]]

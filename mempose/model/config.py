@@ -10,8 +10,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-# NOCS category order; class_ids in NOCS label files are these indices + 1.
-NOCS_CATEGORIES: tuple[str, ...] = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+# NOCS_CATEGORIES is re-exported for modules that still import it from here (data.frames).
+from mempose.conventions import DEFAULT_IMAGE_SIZE, DEFAULT_NUM_POINTS, FPS_NPOINTS, NOCS_CATEGORIES
+
 IMAGE_BACKBONES: tuple[str, ...] = ("dinov2_vits14", "resnet18", "small_cnn")
 
 
@@ -22,15 +23,15 @@ class MemPoseConfig:
     preset: str = "vits14"
     categories: tuple[str, ...] = NOCS_CATEGORIES
     # Inputs (static in the exported graphs)
-    image_size: int = 224
-    num_points: int = 1024
+    image_size: int = DEFAULT_IMAGE_SIZE
+    num_points: int = DEFAULT_NUM_POINTS
     # Image branch
     image_backbone: str = "dinov2_vits14"
     image_channels: int = 128  # C2
     small_cnn_widths: tuple[int, ...] = (32, 64, 96)  # only for small_cnn
     # Point branch: PointNet++ MSG (AG-Pose's 4 SA + 4 FP), MLP widths after the +3 xyz input
     point_channels: int = 128  # C1
-    sa_npoints: tuple[int, ...] = (512, 256, 128, 64)
+    sa_npoints: tuple[int, ...] = FPS_NPOINTS
     sa_radii: tuple[tuple[float, float], ...] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
     sa_nsamples: tuple[int, int] = (16, 32)
     sa_mlps: tuple[tuple[int, ...], ...] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))

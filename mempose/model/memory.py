@@ -40,17 +40,13 @@ How the paper's ambiguities are resolved
 from __future__ import annotations
 
 import math
-from typing import Callable, Literal
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
 
-MemoryStrategy = Literal["merge", "merge_gumbel", "merge_topk", "fifo"]
-MEMORY_STRATEGIES: tuple[str, ...] = ("merge", "merge_gumbel", "merge_topk", "fifo")
-InferenceMemoryMode = Literal["frozen", "update"]
-
-# Keeps -log(-log(u)) finite in float64 for u drawn in float32.
-GUMBEL_EPS = 1e-12
+# GUMBEL_EPS keeps -log(-log(u)) finite in float64 for u drawn in float32; the NumPy twin uses the same.
+from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES, MemoryMode, MemoryStrategy
 
 
 def gumbel_from_uniform(noise: Tensor) -> Tensor:
@@ -134,7 +130,7 @@ class CategoryMemory(nn.Module):
         self.strategy = strategy
         self.gumbel_scale = gumbel_scale
         self.topk = topk
-        self.inference_mode: InferenceMemoryMode = "frozen"
+        self.inference_mode: MemoryMode = "frozen"
         # Multi-process training sets this to a function (category, entries) -> (all categories,
         # all entries) that gathers every rank's batch in rank order, so that each rank applies the
         # same updates (with the same noise from an equally seeded generator) and banks stay equal.
@@ -160,13 +156,13 @@ class CategoryMemory(nn.Module):
         self.register_buffer("fifo_ptr", torch.zeros(num_categories, dtype=torch.int64))
 
     # ------------------------------------------------------------------ modes
-    def set_inference_mode(self, mode: InferenceMemoryMode) -> None:
+    def set_inference_mode(self, mode: MemoryMode) -> None:
         """Memory behaviour in eval mode: ``frozen`` (paper default, buffers fixed) or ``update``.
 
         In training mode (``module.train()``) the memory always updates.
         """
-        if mode not in ("frozen", "update"):
-            raise ValueError(f"inference memory mode must be 'frozen' or 'update', got {mode!r}")
+        if mode not in MEMORY_MODES:
+            raise ValueError(f"inference memory mode must be one of {MEMORY_MODES}, got {mode!r}")
         self.inference_mode = mode
 
     @property

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple, Sequence
 import torch
 from torch import Tensor, nn
 
+from mempose.conventions import MEMORY_MODES
 from mempose.model.checkpoint import atomic_torch_save, make_checkpoint, read_checkpoint, CheckpointError
 from mempose.model.config import MemPoseConfig, get_preset
 from mempose.model.gafa import GeometricAwareFeatureAggregation
@@ -297,8 +298,8 @@ class MemPose(nn.Module):
         """``frozen`` (paper default: buffers fixed at inference) or ``update`` (update before read)."""
         if self.memory is not None:
             self.memory.set_inference_mode(mode)  # type: ignore[arg-type]
-        elif mode not in ("frozen", "update"):
-            raise ValueError(f"inference memory mode must be 'frozen' or 'update', got {mode!r}")
+        elif mode not in MEMORY_MODES:
+            raise ValueError(f"inference memory mode must be one of {MEMORY_MODES}, got {mode!r}")
 
     def train(self, mode: bool = True) -> "MemPose":
         super().train(mode)

@@ -34,6 +34,7 @@ from typing import List, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
+from mempose.conventions import DEFAULT_NUM_POINTS, FPS_NPOINTS
 from mempose.model.ops.ball_query import ball_query
 from mempose.model.ops.fps import fps_index_chain
 from mempose.model.ops.group import gather_points, group_points
@@ -41,8 +42,7 @@ from mempose.model.ops.knn import interpolate_features, pairwise_sq_dists
 
 __all__ = ["PointNet2MSG", "PointNetFeaturePropagation", "PointNetSetAbstractionMSG", "SharedMLP"]
 
-#: AG-Pose defaults (agpose_spec.md section 3).
-SA_NPOINTS: Tuple[int, ...] = (512, 256, 128, 64)
+#: AG-Pose defaults (agpose_spec.md section 3); the points per level are conventions.FPS_NPOINTS.
 SA_RADII: Tuple[Tuple[float, ...], ...] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
 SA_NSAMPLES: Tuple[Tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
 SA_MLPS: Tuple[Tuple[Tuple[int, ...], ...], ...] = (
@@ -201,12 +201,12 @@ class PointNet2MSG(nn.Module):
 
     def __init__(
         self,
-        npoints: Sequence[int] = SA_NPOINTS,
+        npoints: Sequence[int] = FPS_NPOINTS,
         radii: Sequence[Sequence[float]] = SA_RADII,
         nsamples: Sequence[Sequence[int]] = SA_NSAMPLES,
         sa_mlps: Sequence[Sequence[Sequence[int]]] = SA_MLPS,
         fp_mlps: Sequence[Sequence[int]] = FP_MLPS,
-        num_input_points: int = 1024,
+        num_input_points: int = DEFAULT_NUM_POINTS,
     ) -> None:
         super().__init__()
         num_levels = len(npoints)

@@ -25,6 +25,8 @@ from typing import List, Sequence
 
 import numpy as np
 
+from mempose.conventions import FPS_NPOINTS
+
 __all__ = [
     "FPS_BACKENDS",
     "farthest_point_sample",
@@ -33,9 +35,6 @@ __all__ = [
 ]
 
 FPS_BACKENDS = ("numpy", "open3d")
-
-#: Sizes of the PointNet++ MSG levels (AG-Pose): 1024 -> 512 -> 256 -> 128 -> 64.
-DEFAULT_NPOINTS = (512, 256, 128, 64)
 
 
 def _as_float64_points(points: np.ndarray) -> np.ndarray:
@@ -127,7 +126,7 @@ def farthest_point_sample(points: np.ndarray, npoint: int, backend: str = "numpy
 
 
 def fps_index_chain(
-    points: np.ndarray, npoints: Sequence[int] = DEFAULT_NPOINTS, backend: str = "numpy"
+    points: np.ndarray, npoints: Sequence[int] = FPS_NPOINTS, backend: str = "numpy"
 ) -> List[np.ndarray]:
     """Index chain for the PointNet++ set-abstraction levels.
 
@@ -137,7 +136,7 @@ def fps_index_chain(
 
     Args:
         points: (N, 3) or (B, N, 3) point coordinates (rounded to float32 first).
-        npoints: points per level, default (512, 256, 128, 64).
+        npoints: points per level, default ``conventions.FPS_NPOINTS`` (512, 256, 128, 64).
         backend: see :func:`farthest_point_sample`.
 
     Returns:

@@ -29,10 +29,9 @@ from typing import List, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["farthest_point_sample", "fps_index_chain"]
+from mempose.conventions import FPS_NPOINTS
 
-#: Sizes of the PointNet++ MSG levels (AG-Pose): 1024 -> 512 -> 256 -> 128 -> 64.
-DEFAULT_NPOINTS = (512, 256, 128, 64)
+__all__ = ["farthest_point_sample", "fps_index_chain"]
 
 
 @torch.no_grad()
@@ -70,7 +69,7 @@ def farthest_point_sample(points: Tensor, npoint: int) -> Tensor:
 
 
 @torch.no_grad()
-def fps_index_chain(points: Tensor, npoints: Sequence[int] = DEFAULT_NPOINTS) -> List[Tensor]:
+def fps_index_chain(points: Tensor, npoints: Sequence[int] = FPS_NPOINTS) -> List[Tensor]:
     """Index chain for the PointNet++ set-abstraction levels.
 
     ``chain[0]`` samples ``npoints[0]`` of the input points; ``chain[l]`` samples ``npoints[l]`` of
@@ -78,7 +77,7 @@ def fps_index_chain(points: Tensor, npoints: Sequence[int] = DEFAULT_NPOINTS) ->
 
     Args:
         points: (B, N, 3) coordinates (rounded to float32 first).
-        npoints: points per level, default (512, 256, 128, 64).
+        npoints: points per level, default ``conventions.FPS_NPOINTS`` (512, 256, 128, 64).
 
     Returns:
         list of (B, npoints[l]) int64 tensors.
