@@ -66,7 +66,7 @@ def bbox_naive(mask_bool):
 
 def backproject_naive(pixels, depth_m, intr):
     """Loop over (row, col) pixels: x = (u - cx) z / fx, y = (v - cy) z / fy."""
-    fx, fy, cx, cy = intr
+    fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
     out = []
     for (v, u), z in zip(pixels, depth_m):
         out.append(((u - cx) * z / fx, (v - cy) * z / fy, z))
@@ -362,11 +362,12 @@ def _empty_scene():
 
 def test_depth_is_camera_z_on_a_plane():
     """Table only, camera 0.8 m up looking down at 40 deg: depth = analytic plane intersection."""
-    intr = synth.Intrinsics.named("real")
+    camera = synth.RenderCamera.preset("real")
+    intr = camera.intrinsics
     scene = _empty_scene()
     position = np.array([0.0, 0.8, 0.8 / math.tan(math.radians(40))])
     view = synth.CameraView(rotation=synth._look_at(position, np.zeros(3)), position=position)
-    frame = synth.SceneRenderer(scene).render(view, intr, np.random.default_rng(0), noise=False)
+    frame = synth.SceneRenderer(scene).render(view, camera, np.random.default_rng(0), noise=False)
     rng = np.random.default_rng(1)
     rows, cols = rng.integers(200, 480, 50), rng.integers(0, 640, 50)
     for v, u in zip(rows, cols):
@@ -391,7 +392,7 @@ def _single_object_scene(category, yaw, seed=0):
 
 def test_handle_visibility_known_answer():
     """Handle at world +x (yaw 0): hidden seen from -x at table height, visible seen from +z."""
-    intr = synth.Intrinsics.named("real")
+    intr = synth.RenderCamera.preset("real")
     scene = _single_object_scene("mug", 0.0)
     renderer = synth.SceneRenderer(scene)
     target = np.array([0.0, 0.05, 0.0])
@@ -411,7 +412,7 @@ def test_handle_visibility_known_answer():
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth_frame")
-    intr = synth.Intrinsics.named("real")
+    intr = synth.RenderCamera.preset("real")
     rng = np.random.default_rng(11)
     scene = synth.compose_scene(rng, "train", 8, categories=list(S.CATEGORIES))
     frames = list(synth.render_scene_frames(scene, rng, 2, intr, noise=False))
@@ -455,7 +456,7 @@ def test_scene_composition(rendered):
 
 
 def test_views_in_range():
-    intr = synth.Intrinsics.named("real")
+    intr = synth.RenderCamera.preset("real")
     for seed in range(6):
         rng = np.random.default_rng(seed)
         scene = synth.compose_scene(rng)
@@ -526,7 +527,7 @@ def _object_points(data, intr, index, limit=400):
 
 def test_depth_backprojects_onto_the_mesh(rendered):
     """Back-project with the intrinsics, map into the object frame by the label pose: on the mesh."""
-    intr = synth.INTRINSICS["real"]
+    intr = synth.INTRINSICS_PRESETS["real"]
     by_name = {o.shape.name: o for o in rendered["scene"].objects}
     checked = 0
     for stem in rendered["stems"]:
@@ -549,7 +550,7 @@ def test_depth_backprojects_onto_the_mesh(rendered):
 
 def test_nocs_map_consistent_with_pose(rendered):
     """scales * R @ nocs + t equals the back-projected point (coord.png decoded as documented)."""
-    intr = synth.INTRINSICS["real"]
+    intr = synth.INTRINSICS_PRESETS["real"]
     for stem, frame in zip(rendered["stems"], rendered["frames"]):
         data = _read(stem)
         labels = data["labels"]
@@ -615,7 +616,7 @@ def test_depth_jumps_match_naive_twin():
 
 
 def test_noise_corrupts_depth_but_not_the_labels():
-    intr = synth.Intrinsics.named("real")
+    intr = synth.RenderCamera.preset("real")
     scene = synth.compose_scene(np.random.default_rng(2), num_objects=4)
     clean = list(synth.render_scene_frames(scene, np.random.default_rng(5), 1, intr, noise=False))[0]
     noisy = list(synth.render_scene_frames(scene, np.random.default_rng(5), 1, intr, noise=True))[0]
@@ -654,7 +655,7 @@ def test_same_seed_gives_byte_identical_files(tmp_path):
 def test_cli_writes_frames_list_and_dataset_json(tmp_path, capsys):
     out = tmp_path / "out"
     assert synth.main(["--out", str(out), "--frames", "3", "--frames-per-scene", "2", "--split", "test",
-                       "--camera", "camera", "--seed", "1", "--instances-per-category", "5", "--no-progress"]) == 0
+                       "--intrinsics-preset", "camera", "--seed", "1", "--instances-per-category", "5", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "wrote 3 frames" in printed and "s/frame" in printed
     stems = (out / "test_list.txt").read_text().splitlines()
@@ -748,4 +749,65 @@ def test_out_replaces_its_own_split_only_with_overwrite(tmp_path):
     before = snapshot(tmp_path)
     code, lines = synth_cli(out, 3, "--split", "train", "--overwrite")
     assert code == 2 and len(lines) == 1 and "0000_color.png exists and is not a file of this dataset's" in lines[0]
+    assert_unchanged(before, tmp_path)
+
+
+# --------------------------------------------------------------------------------------------
+# Camera presets and the command line (mempose.cli_common)
+# --------------------------------------------------------------------------------------------
+
+def test_intrinsics_presets_are_the_conventions_cameras():
+    from mempose import conventions
+
+    assert synth.INTRINSICS_PRESETS == {"real": conventions.REAL275_INTRINSICS,
+                                        "camera": conventions.CAMERA25_INTRINSICS}
+    camera = synth.RenderCamera.preset("camera")
+    assert camera.intrinsics is conventions.CAMERA25_INTRINSICS and (camera.width, camera.height) == (640, 480)
+    directions = camera.pixel_directions()
+    assert directions.shape == (480, 640, 3)
+    # pixel (row 10, column 600) -> ((u - cx) / fx, (v - cy) / fy, 1), no half-pixel offset
+    np.testing.assert_allclose(directions[10, 600], [(600 - 319.5) / 577.5, (10 - 239.5) / 577.5, 1.0], rtol=1e-15)
+    # bare intrinsics render at the NOCS image size
+    assert synth.as_render_camera(conventions.CAMERA25_INTRINSICS) == camera
+    with pytest.raises(ValueError, match="intrinsics preset must be one of"):
+        synth.RenderCamera.preset("kinect")
+
+
+def test_deprecated_synth_intrinsics_name_gives_the_conventions_preset():
+    from mempose import conventions
+
+    with pytest.warns(DeprecationWarning, match="synth.Intrinsics is deprecated"):
+        old = synth.Intrinsics
+    assert old.named("real") is conventions.REAL275_INTRINSICS
+    assert not hasattr(synth, "Frame")  # the rendered frame is synth.RenderedFrame (data.frames has Frame)
+
+
+def test_cli_version_and_quiet(tmp_path):
+    from mempose import __version__
+
+    done = subprocess.run([sys.executable, "-m", "mempose.data.synth", "--version"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == f"mempose-synth {__version__}"
+    out = tmp_path / "q"
+    done = subprocess.run([sys.executable, "-m", "mempose.data.synth", "--out", str(out), "--frames", "1",
+                           "--frames-per-scene", "1", "--instances-per-category", "2", "--no-noise", "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stderr == ""  # no bar on a pipe, no log lines
+    assert done.stdout.splitlines() == [f"mempose-synth: wrote 1 frames (1 scenes) of 'train' to {out}"]
+
+
+def test_cli_deprecated_camera_flag_and_bad_presets(tmp_path):
+    out = tmp_path / "data"
+    code, lines = synth_cli(out, 1, "--camera", "camera")  # the old spelling still works, with a note
+    assert code == 0 and lines == ["mempose-synth: --camera is deprecated, use --intrinsics-preset camera"]
+    split = json.loads((out / "dataset.json").read_text())["splits"]["train"]
+    assert split["camera"] == "camera" and split["intrinsics"] == {"fx": 577.5, "fy": 577.5, "cx": 319.5, "cy": 239.5}
+
+    before = snapshot(tmp_path)
+    for extra, reason in ((["--camera", "real", "--intrinsics-preset", "camera"],
+                           "--camera real and --intrinsics-preset camera disagree"),
+                          (["--intrinsics-preset", "kinect"], "argument --intrinsics-preset: invalid choice: 'kinect'"),
+                          (["--frames-per-scene", "0"], "argument --frames-per-scene: must be at least 1, got 0")):
+        code, lines = synth_cli(tmp_path / "new", 1, *extra)
+        assert code == 2 and len(lines) == 1 and lines[0].startswith(f"mempose-synth: {reason}"), lines
     assert_unchanged(before, tmp_path)

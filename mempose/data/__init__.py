@@ -6,5 +6,10 @@
   NOCS maps and colour on the CPU with open3d's ``RaycastingScene`` and writes the NOCS file layout
   (``mempose-synth``).
 
-These modules use NumPy, OpenCV and open3d only; nothing in this package imports torch.
+* :mod:`mempose.data.frames`, :mod:`mempose.data.preprocess` and :mod:`mempose.data.detections` read
+  frames and build the network's inputs, for training and the CPU runtime alike.
+
+Shared constants (categories, intrinsics, defaults) come from :mod:`mempose.conventions`. Every module
+here but :mod:`mempose.data.dataset` (the torch training ``Dataset``) is torch-free: NumPy, OpenCV and,
+at render time only, open3d (tests/test_boundary.py checks it).
 """

@@ -44,6 +44,7 @@ import pickle
 import re
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
@@ -51,6 +52,16 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from mempose import conventions
+from mempose.cli_common import (
+    OneLineParser,
+    UsageError,
+    add_output_flags,
+    add_version,
+    positive_int,
+    progress_enabled,
+    run_cli,
+)
 from mempose.data.shapes import (
     CATEGORIES,
     GENERATOR_VERSION,
@@ -61,17 +72,17 @@ from mempose.data.shapes import (
 )
 
 __all__ = [
-    "INTRINSICS",
+    "INTRINSICS_PRESETS",
     "IMAGE_WIDTH",
     "IMAGE_HEIGHT",
     "BACKGROUND_ID",
     "MIN_VISIBLE_PIXELS",
     "METRIC_SIZE_RANGES",
-    "Intrinsics",
+    "RenderCamera",
     "SceneObject",
     "Scene",
     "CameraView",
-    "Frame",
+    "RenderedFrame",
     "compose_scene",
     "sample_view",
     "SceneRenderer",
@@ -83,10 +94,10 @@ __all__ = [
 ]
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
-#: (fx, fy, cx, cy) of REAL275 (``--camera real``) and CAMERA25 (``--camera camera``).
-INTRINSICS: Dict[str, Tuple[float, float, float, float]] = {
-    "real": (591.0125, 590.16775, 322.525, 244.11084),
-    "camera": (577.5, 577.5, 319.5, 239.5),
+#: The cameras ``--intrinsics-preset`` names: REAL275's (``real``) and CAMERA25's (``camera``).
+INTRINSICS_PRESETS: Dict[str, conventions.Intrinsics] = {
+    "real": conventions.REAL275_INTRINSICS,
+    "camera": conventions.CAMERA25_INTRINSICS,
 }
 BACKGROUND_ID = 255
 #: Objects with fewer valid-depth mask pixels are not labelled (the DPDN / SPD rule).
@@ -123,34 +134,52 @@ _INVALID_ID = 0xFFFFFFFF
 # Data types
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics; ``(u, v)`` = (column, row), no half-pixel offset."""
+def preset_intrinsics(name: str) -> conventions.Intrinsics:
+    """The intrinsics of a preset of :data:`INTRINSICS_PRESETS`; ValueError naming the presets."""
+    if name not in INTRINSICS_PRESETS:
+        raise ValueError(f"intrinsics preset must be one of {sorted(INTRINSICS_PRESETS)}, got {name!r}")
+    return INTRINSICS_PRESETS[name]
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+
+@dataclass(frozen=True)
+class RenderCamera:
+    """The camera frames are rendered with: its pinhole intrinsics and the image size in pixels."""
+
+    intrinsics: conventions.Intrinsics
     width: int = IMAGE_WIDTH
     height: int = IMAGE_HEIGHT
 
     @classmethod
-    def named(cls, name: str) -> "Intrinsics":
-        if name not in INTRINSICS:
-            raise ValueError(f"camera must be one of {sorted(INTRINSICS)}, got {name!r}")
-        return cls(*INTRINSICS[name])
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """(3, 3) K."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+    def preset(cls, name: str) -> "RenderCamera":
+        """A preset's intrinsics (:data:`INTRINSICS_PRESETS`) at the NOCS image size, 640 x 480."""
+        return cls(preset_intrinsics(name))
 
     def pixel_directions(self) -> np.ndarray:
         """(H, W, 3) float64 camera-frame ray directions with z = 1 (so ray parameter = depth z)."""
+        k = self.intrinsics
         u = np.arange(self.width, dtype=np.float64)
         v = np.arange(self.height, dtype=np.float64)
         uu, vv = np.meshgrid(u, v)
-        return np.stack([(uu - self.cx) / self.fx, (vv - self.cy) / self.fy, np.ones_like(uu)], axis=-1)
+        return np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu)], axis=-1)
+
+
+def as_render_camera(camera: "RenderCamera | conventions.Intrinsics") -> RenderCamera:
+    """``camera`` itself, or bare intrinsics at the NOCS image size (640 x 480)."""
+    return camera if isinstance(camera, RenderCamera) else RenderCamera(camera)
+
+
+def __getattr__(name: str):
+    # Deprecated name kept for callers of the removed ``synth.Intrinsics.named(preset)``
+    # (mempose.export.quantize): it now gives the preset's mempose.conventions.Intrinsics.
+    if name == "Intrinsics":
+        warnings.warn("mempose.data.synth.Intrinsics is deprecated: use mempose.conventions.Intrinsics, "
+                      "synth.preset_intrinsics or synth.RenderCamera.preset", DeprecationWarning, stacklevel=2)
+        return _DeprecatedIntrinsicsPresets
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class _DeprecatedIntrinsicsPresets:
+    named = staticmethod(preset_intrinsics)
 
 
 @dataclass
@@ -224,8 +253,8 @@ class CameraView:
 
 
 @dataclass
-class Frame:
-    """One rendered frame.
+class RenderedFrame:
+    """One rendered frame (in memory; :func:`write_frame` writes its files).
 
     Attributes:
         color: (H, W, 3) uint8 RGB.
@@ -417,10 +446,13 @@ def _look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.
     return rotation
 
 
-def sample_view(rng: np.random.Generator, scene: Scene, frame_index: int, intrinsics: Intrinsics) -> CameraView:
+def sample_view(rng: np.random.Generator, scene: Scene, frame_index: int,
+                camera: "RenderCamera | conventions.Intrinsics") -> CameraView:
     """The ``frame_index``-th view of a scene: 0.4-1.2 m away, 20-60 deg down, sweeping in azimuth."""
+    camera = as_render_camera(camera)
     params = scene.view_params
-    half_fov = math.atan(min(intrinsics.width / 2.0 / intrinsics.fx, intrinsics.height / 2.0 / intrinsics.fy))
+    k = camera.intrinsics
+    half_fov = math.atan(min(camera.width / 2.0 / k.fx, camera.height / 2.0 / k.fy))
     # Close enough to see detail, far enough that most of the arrangement fits the image.
     near = min(1.2, max(0.4, 0.75 * scene.radius / math.tan(half_fov)))
     distance = near + (1.2 - near) * params["distance"] + rng.normal(0.0, 0.04)
@@ -510,7 +542,7 @@ class SceneRenderer:
             )
         self.geometry_to_instance = np.array([BACKGROUND_ID] + [o.instance_id for o in scene.objects], np.int64)
 
-    def cast(self, view: CameraView, intrinsics: Intrinsics) -> Dict[str, np.ndarray]:
+    def cast(self, view: CameraView, camera: "RenderCamera | conventions.Intrinsics") -> Dict[str, np.ndarray]:
         """Cast one ray per pixel.
 
         Returns (H, W[, k]) arrays: ``t_hit`` (= camera-frame z, inf on a miss), ``geometry_ids``,
@@ -518,7 +550,7 @@ class SceneRenderer:
         ``directions`` (float64 world-frame ray directions, camera z component 1).
         """
         o3d = self._o3d
-        directions_cam = intrinsics.pixel_directions()
+        directions_cam = as_render_camera(camera).pixel_directions()
         directions = directions_cam @ view.rotation  # camera -> world (row vectors: d_w = R^T d_c)
         origins = np.broadcast_to(view.position, directions.shape)
         rays = np.concatenate([origins, directions], axis=-1).astype(np.float32)
@@ -536,15 +568,15 @@ class SceneRenderer:
     def render(
         self,
         view: CameraView,
-        intrinsics: Intrinsics,
+        camera: "RenderCamera | conventions.Intrinsics",
         rng: np.random.Generator,
         noise: bool = True,
         hits: Optional[Dict[str, np.ndarray]] = None,
-    ) -> Frame:
+    ) -> RenderedFrame:
         """Render a frame from ``view``; ``rng`` drives only the sensor corruptions."""
         scene = self.scene
         if hits is None:
-            hits = self.cast(view, intrinsics)
+            hits = self.cast(view, camera)
         h, w = hits["t_hit"].shape
         # Work on the flat list of hit pixels; shading in float32, NOCS in float64.
         t_all = hits["t_hit"].reshape(-1)
@@ -644,7 +676,7 @@ class SceneRenderer:
         instance, coord = instance_map.reshape(h, w), coord_map.reshape(h, w, 3)
         return self._finish(view, instance, coord, color8, depth_mm, handle_pixels)
 
-    def _finish(self, view, instance, coord, color8, depth_mm, handle_pixels) -> Frame:
+    def _finish(self, view, instance, coord, color8, depth_mm, handle_pixels) -> RenderedFrame:
         """Drop objects with < MIN_VISIBLE_PIXELS valid pixels, then build labels and meta."""
         records = []
         for obj in self.scene.objects:
@@ -677,7 +709,7 @@ class SceneRenderer:
             "handle_visibility": np.array([r[4] for r in records], np.int32),
         }
         meta = [f"{r[0].instance_id} {r[0].shape.class_id} {r[0].shape.name}" for r in records]
-        return Frame(color=color8, depth=depth_mm, mask=instance.astype(np.uint8), coord=coord.astype(np.float32), labels=labels, meta=meta)
+        return RenderedFrame(color=color8, depth=depth_mm, mask=instance.astype(np.uint8), coord=coord.astype(np.float32), labels=labels, meta=meta)
 
 
 def depth_jumps(depth: np.ndarray, missing: float = 10.0) -> np.ndarray:
@@ -742,7 +774,7 @@ def encode_coord(coord: np.ndarray, mask: np.ndarray) -> np.ndarray:
 FRAME_SUFFIXES = ("_color.png", "_depth.png", "_mask.png", "_coord.png", "_meta.txt", "_label.pkl")
 
 
-def write_frame(stem: "str | os.PathLike", frame: Frame) -> None:
+def write_frame(stem: "str | os.PathLike", frame: RenderedFrame) -> None:
     """Write ``<stem>_color.png``, ``_depth.png``, ``_mask.png``, ``_coord.png``, ``_meta.txt``,
     ``_label.pkl`` in the formats of docs/data_formats.md."""
     stem = str(stem)
@@ -772,11 +804,12 @@ def render_scene_frames(
     scene: Scene,
     rng: np.random.Generator,
     num_frames: int,
-    intrinsics: Intrinsics,
+    camera: "RenderCamera | conventions.Intrinsics",
     noise: bool = True,
     max_view_tries: int = 6,
-) -> Iterator[Frame]:
+) -> Iterator[RenderedFrame]:
     """Yield ``num_frames`` views of a scene, re-drawing a view that shows too few objects."""
+    camera = as_render_camera(camera)
     renderer = SceneRenderer(scene)
     # Sensor noise gets its own stream so the views do not depend on ``noise``.
     sensor_rng = np.random.default_rng(int(rng.integers(2**63)))
@@ -784,14 +817,14 @@ def render_scene_frames(
     for index in range(num_frames):
         best = None
         for _ in range(max_view_tries):
-            view = sample_view(rng, scene, index, intrinsics)
-            hits = renderer.cast(view, intrinsics)
+            view = sample_view(rng, scene, index, camera)
+            hits = renderer.cast(view, camera)
             shown = int(np.sum(renderer.visible_counts(hits) >= MIN_VISIBLE_PIXELS))
             if best is None or shown > best[0]:
                 best = (shown, view, hits)
             if shown >= want:
                 break
-        yield renderer.render(best[1], intrinsics, sensor_rng, noise=noise, hits=best[2])
+        yield renderer.render(best[1], camera, sensor_rng, noise=noise, hits=best[2])
 
 
 class SynthUsageError(ValueError):
@@ -886,7 +919,7 @@ def generate(
     frames: int,
     seed: int = 0,
     split: str = "train",
-    camera: str = "real",
+    intrinsics_preset: str = "real",
     frames_per_scene: int = 6,
     instances_per_category: int = 32,
     noise: bool = True,
@@ -897,7 +930,8 @@ def generate(
     """Write ``frames`` frames of ``split`` under ``out_dir`` (NOCS layout); returns a summary.
 
     Layout: ``<out>/<split>/scene_<k>/<i:04d>_*`` (k from 1), ``<out>/<split>_list.txt`` (stems
-    relative to ``out``) and ``<out>/dataset.json`` (per split: seed, camera, counts, instances).
+    relative to ``out``) and ``<out>/dataset.json`` (per split: seed, ``camera`` (the intrinsics preset's
+    name) and ``intrinsics``, counts, instances).
     ``out_dir`` is checked first by :func:`check_output_dir` (``overwrite``: replace an existing
     split of this dataset, removing its frames that the new run does not rewrite).
 
@@ -908,12 +942,14 @@ def generate(
         raise SynthUsageError(f"split must be 'train' or 'test', got {split!r}")
     if frames < 1 or frames_per_scene < 1 or instances_per_category < 1:
         raise SynthUsageError("frames, frames_per_scene and instances_per_category must be >= 1")
+    if intrinsics_preset not in INTRINSICS_PRESETS:
+        raise SynthUsageError(f"intrinsics preset must be one of {sorted(INTRINSICS_PRESETS)}, got {intrinsics_preset!r}")
     stale = check_output_dir(out_dir, split, frames, frames_per_scene, overwrite)
     from tqdm import tqdm
 
     out = Path(out_dir)
     _remove_frames(out, stale)
-    intrinsics = Intrinsics.named(camera)
+    camera = RenderCamera.preset(intrinsics_preset)
     start = time.perf_counter()
     stems: List[str] = []
     objects_per_category = {c: 0 for c in CATEGORIES}
@@ -924,7 +960,7 @@ def generate(
     for scene_index, planned in enumerate(scene_stems, start=1):
         rng = scene_rng(seed, split, scene_index)
         scene = compose_scene(rng, split, instances_per_category, mug_origin)
-        for stem, frame in zip(planned, render_scene_frames(scene, rng, len(planned), intrinsics, noise=noise)):
+        for stem, frame in zip(planned, render_scene_frames(scene, rng, len(planned), camera, noise=noise)):
             write_frame(out / stem, frame)
             stems.append(stem)
             for class_id, name in zip(frame.labels["class_ids"], frame.labels["model_list"]):
@@ -942,8 +978,8 @@ def generate(
     dataset.update(generator="mempose-synth", generator_version=GENERATOR_VERSION)
     dataset.setdefault("splits", {})[split] = {
         "seed": int(seed),
-        "camera": camera,
-        "intrinsics": dict(zip(("fx", "fy", "cx", "cy"), INTRINSICS[camera])),
+        "camera": intrinsics_preset,
+        "intrinsics": camera.intrinsics.to_dict(),
         "frames": len(stems),
         "scenes": num_scenes,
         "frames_per_scene": frames_per_scene,
@@ -968,54 +1004,86 @@ def generate(
     }
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mempose-synth",
-        description="Render synthetic table-top scenes of the 6 NOCS categories in the NOCS file layout (CPU, open3d).",
+PROG = "mempose-synth"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog=PROG,
+        description="Render synthetic table-top scenes of the 6 NOCS categories in the NOCS file layout "
+                    "(CPU, open3d). Never overwrites a file it did not write.",
     )
-    parser.add_argument("--out", required=True, help="output root; frames go to OUT/SPLIT/scene_K/")
-    parser.add_argument("--frames", type=int, required=True, help="number of frames to write")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (instances depend only on the split)")
-    parser.add_argument("--split", choices=sorted(SPLIT_CODES), default="train")
-    parser.add_argument("--camera", choices=sorted(INTRINSICS), default="real", help="REAL275 or CAMERA25 intrinsics")
-    parser.add_argument("--frames-per-scene", type=int, default=6, help="views of one arrangement")
-    parser.add_argument("--instances-per-category", type=int, default=32, help="instance pool size per category and split")
-    parser.add_argument("--mug-origin", choices=("body", "box"), default="body",
-                        help="mug frame: body axis (DPDN/SPD labels, default) or tight box (original NOCS)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output root, new or empty or a dataset of mempose-synth's own; frames go to "
+                             "DIR/SPLIT/scene_K/")
+    parser.add_argument("--frames", type=positive_int, required=True, metavar="N", help="number of frames to write")
+    parser.add_argument("--seed", type=int, default=0, metavar="S",
+                        help="scene seed (the object instances depend only on the split)")
+    parser.add_argument("--split", choices=sorted(SPLIT_CODES), default="train", metavar="SPLIT",
+                        help="which instance pool the objects come from (train and test never share one)")
+    parser.add_argument("--intrinsics-preset", choices=sorted(INTRINSICS_PRESETS), default=None, metavar="NAME",
+                        help="the camera rendered with, 640x480: real = REAL275's intrinsics, camera = "
+                             "CAMERA25's (default: real)")
+    # Deprecated spelling of --intrinsics-preset (mempose-run's --camera is a JSON file, not a preset).
+    parser.add_argument("--camera", choices=sorted(INTRINSICS_PRESETS), default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--frames-per-scene", type=positive_int, default=6, metavar="N",
+                        help="views of one arrangement")
+    parser.add_argument("--instances-per-category", type=positive_int, default=32, metavar="N",
+                        help="instance pool size per category and split")
+    parser.add_argument("--mug-origin", choices=("body", "box"), default="body", metavar="ORIGIN",
+                        help="mug frame: body = its body axis (DPDN/SPD labels), box = its tight box "
+                             "(original NOCS)")
     parser.add_argument("--no-noise", action="store_true", help="no depth noise, holes or image noise")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a split this dataset already holds (only files mempose-synth wrote)")
+    add_output_flags(parser)
+    add_version(parser)
     return parser
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Console entry point ``mempose-synth``."""
-    args = _build_parser().parse_args(argv)
+def _intrinsics_preset(args: argparse.Namespace) -> str:
+    """The preset --intrinsics-preset (or the deprecated --camera) names; UsageError when they disagree."""
+    if args.camera is not None:
+        if args.intrinsics_preset not in (None, args.camera):
+            raise UsageError(f"--camera {args.camera} and --intrinsics-preset {args.intrinsics_preset} disagree; "
+                             f"give only --intrinsics-preset")
+        if not args.quiet:
+            print(f"{PROG}: --camera is deprecated, use --intrinsics-preset {args.camera}", file=sys.stderr)
+        return args.camera
+    return args.intrinsics_preset or "real"
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
+    args = build_parser().parse_args(argv)
+    preset = _intrinsics_preset(args)
     try:
         summary = generate(
             args.out,
             args.frames,
             seed=args.seed,
             split=args.split,
-            camera=args.camera,
+            intrinsics_preset=preset,
             frames_per_scene=args.frames_per_scene,
             instances_per_category=args.instances_per_category,
             noise=not args.no_noise,
             mug_origin=args.mug_origin,
-            progress=not args.no_progress,
+            progress=progress_enabled(args),
             overwrite=args.overwrite,
         )
     except SynthUsageError as exc:
-        print(f"mempose-synth: {exc}", file=sys.stderr)
-        return 2
-    per_category = ", ".join(f"{c} {n}" for c, n in summary["objects_per_category"].items())
-    print(
-        f"mempose-synth: wrote {summary['frames']} frames ({summary['scenes']} scenes) of '{args.split}' to {args.out}\n"
-        f"  labelled objects per category: {per_category}\n"
-        f"  {summary['seconds']:.1f} s ({summary['seconds_per_frame']:.3f} s/frame); list: {summary['list_file']}"
-    )
+        raise UsageError(str(exc)) from None
+    print(f"{PROG}: wrote {summary['frames']} frames ({summary['scenes']} scenes) of '{args.split}' to {args.out}")
+    if not args.quiet:
+        per_category = ", ".join(f"{c} {n}" for c, n in summary["objects_per_category"].items())
+        print(f"  labelled objects per category: {per_category}\n"
+              f"  {summary['seconds']:.1f} s ({summary['seconds_per_frame']:.3f} s/frame); "
+              f"list: {summary['list_file']}")
     return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point ``mempose-synth``: exit 0, or 2 with one line on stderr for a usage error."""
+    return run_cli(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":
