@@ -756,7 +756,7 @@ def test_out_replaces_its_own_split_only_with_overwrite(tmp_path):
 # Camera presets and the command line (mempose.cli_common)
 # --------------------------------------------------------------------------------------------
 
-def test_intrinsics_presets_are_the_conventions_cameras():
+def test_intrinsics_presets_are_the_conventions_cameras(tmp_path):
     from mempose import conventions
 
     assert synth.INTRINSICS_PRESETS == {"real": conventions.REAL275_INTRINSICS,
@@ -771,6 +771,10 @@ def test_intrinsics_presets_are_the_conventions_cameras():
     assert synth.as_render_camera(conventions.CAMERA25_INTRINSICS) == camera
     with pytest.raises(ValueError, match="intrinsics preset must be one of"):
         synth.RenderCamera.preset("kinect")
+    before = snapshot(tmp_path)
+    with pytest.raises(synth.SynthUsageError, match=r"intrinsics preset must be one of \['camera', 'real'\]"):
+        synth.generate(tmp_path / "out", 1, intrinsics_preset="kinect", progress=False)
+    assert_unchanged(before, tmp_path)
 
 
 def test_deprecated_synth_intrinsics_name_gives_the_conventions_preset():

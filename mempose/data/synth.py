@@ -942,14 +942,15 @@ def generate(
         raise SynthUsageError(f"split must be 'train' or 'test', got {split!r}")
     if frames < 1 or frames_per_scene < 1 or instances_per_category < 1:
         raise SynthUsageError("frames, frames_per_scene and instances_per_category must be >= 1")
-    if intrinsics_preset not in INTRINSICS_PRESETS:
-        raise SynthUsageError(f"intrinsics preset must be one of {sorted(INTRINSICS_PRESETS)}, got {intrinsics_preset!r}")
+    try:
+        camera = RenderCamera.preset(intrinsics_preset)
+    except ValueError as exc:
+        raise SynthUsageError(str(exc)) from None
     stale = check_output_dir(out_dir, split, frames, frames_per_scene, overwrite)
     from tqdm import tqdm
 
     out = Path(out_dir)
     _remove_frames(out, stale)
-    camera = RenderCamera.preset(intrinsics_preset)
     start = time.perf_counter()
     stems: List[str] = []
     objects_per_category = {c: 0 for c in CATEGORIES}
