@@ -10,7 +10,6 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-# NOCS_CATEGORIES is re-exported for modules that still import it from here (data.frames).
 from mempose.conventions import DEFAULT_IMAGE_SIZE, DEFAULT_NUM_POINTS, FPS_NPOINTS, NOCS_CATEGORIES
 
 IMAGE_BACKBONES: tuple[str, ...] = ("dinov2_vits14", "resnet18", "small_cnn")
