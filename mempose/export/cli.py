@@ -1,5 +1,5 @@
 """``mempose-export ckpt.pt [-o DIR] [--overwrite] [--opset N] [--no-verify]``
-``[--int8 [--int8-force] [--int8-objects K]]``.
+``[--int8 [--int8-force] [--int8-objects K]] [--quiet]``.
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
 says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),
@@ -12,54 +12,73 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mempose.cli_common import (OneLineParser, UsageError, add_output_flags, add_version, positive_int,
+                                run_cli)
+from mempose.export.exporter import DEFAULT_OPSET
+from mempose.export.quantize import DEFAULT_TEST_OBJECTS
 from mempose.model.checkpoint import CheckpointError
+
+PROG = "mempose-export"
+INTERRUPTED_EXIT_CODE = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mempose-export",
+    parser = OneLineParser(
+        prog=PROG,
         description="Export a MemPose checkpoint to three ONNX graphs, a NumPy memory bank and a manifest.",
     )
     parser.add_argument("checkpoint", help="ckpt.pt written by mempose-init or mempose-train")
     parser.add_argument("-o", "--out", default=None,
-                        help="model directory (default: next to the checkpoint, named after it); a new path, "
-                             "an empty folder or, with --overwrite, an earlier model directory")
+                        help="model directory: a new path, an empty folder or, with --overwrite, an earlier "
+                             "model directory (when not given: next to the checkpoint, named after it)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing mempose model directory at --out (nothing else is ever replaced)")
-    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--opset", type=positive_int, default=DEFAULT_OPSET, help="ONNX opset")
     parser.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
-    parser.add_argument("--verify-frames", type=int, default=3, help="frames per memory mode in the check")
+    parser.add_argument("--verify-frames", type=positive_int, default=3,
+                        help="frames per memory mode in the onnxruntime-vs-torch check")
     parser.add_argument("--int8", action="store_true",
                         help="also write dynamic int8 graphs (encoder.int8.onnx), checked against fp32")
     parser.add_argument("--int8-force", action="store_true",
                         help="keep the int8 graphs even when they fail the accuracy check (implies --int8)")
-    parser.add_argument("--int8-objects", type=int, default=64,
-                        help="rendered objects in the int8 accuracy check (default 64)")
+    parser.add_argument("--int8-objects", type=positive_int, default=DEFAULT_TEST_OBJECTS,
+                        help="rendered objects in the int8 accuracy check")
+    add_output_flags(parser, progress=False)  # no bar; --quiet silences the per-file log lines
+    add_version(parser)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def result_line(report) -> str:
+    """The one line that remains with --quiet: where the model went and how far it was checked."""
+    checked = {None: "not verified (--no-verify)", True: "verified against torch"}[report.verified]
+    if report.int8 is not None:
+        checked += ", int8 graphs kept" + ("" if report.int8.passed else " although they failed their check")
+    return f"wrote {report.out_dir}: {checked}, {report.seconds:.1f} s"
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    for flag, value in (("--int8-objects", args.int8_objects), ("--verify-frames", args.verify_frames)):
-        if value < 1:
-            print(f"mempose-export: {flag} must be at least 1, not {value}", file=sys.stderr)
-            return 2
     from mempose.export.exporter import ExportError, OutputDirRefused, export_model
 
+    log = (lambda _line: None) if args.quiet else print
     try:
-        export_model(args.checkpoint, args.out, opset=args.opset, verify=not args.no_verify,
-                     verify_frames=args.verify_frames, int8=args.int8, int8_force=args.int8_force,
-                     int8_objects=args.int8_objects, overwrite=args.overwrite)
+        report = export_model(args.checkpoint, args.out, opset=args.opset, verify=not args.no_verify,
+                              verify_frames=args.verify_frames, int8=args.int8, int8_force=args.int8_force,
+                              int8_objects=args.int8_objects, overwrite=args.overwrite, log=log)
     except (CheckpointError, OutputDirRefused) as exc:
-        print(f"mempose-export: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     except ExportError as exc:
-        print(f"mempose-export: {exc}", file=sys.stderr)
+        print(f"{PROG}: {exc}", file=sys.stderr)  # not a usage error: the directory was written
         return 1
     except KeyboardInterrupt:  # the exporter has removed its staging folder by now
-        print("mempose-export: interrupted", file=sys.stderr)
-        return 130
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
+    print(result_line(report))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":
