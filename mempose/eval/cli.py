@@ -1,11 +1,12 @@
-"""``mempose-eval RESULTS [--json OUT [--overwrite]] [--iou {original,corrected}] [--skip-bad]``.
+"""``mempose-eval RESULTS [--json OUT [--overwrite]] [--iou {original,corrected}] [--skip-bad] [--quiet]``.
 
 RESULTS is a directory searched recursively for ``*.pkl`` (sorted), or one pickle holding a
 per-image result dict or a list of them (NOCS result format, ``docs/data_formats.md``). Prints a
 markdown table (rows: mean, then each class; columns IoU25, IoU50, IoU75, 5°2cm, 5°5cm, 10°2cm,
 10°5cm, in percent) with the counts of images and instances. ``--json OUT`` writes
 ``{"mean": {...}, "per_class": {"bottle": {...}, ...}}`` with the keys ``IoU25 ... 10deg5cm`` in
-percent (NaN as null), atomically; an existing OUT is replaced only with ``--overwrite``.
+percent (NaN as null), atomically; an existing OUT is replaced only with ``--overwrite``. ``--quiet``
+prints the table alone; a bar over the pickles is drawn only when stderr is a terminal.
 
 Pickles are loaded with :func:`mempose.safe_pickle.load_data_pickle`: one that names anything but
 containers, numbers, strings and NumPy arrays (``os.system`` ...) is refused, never run.
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from mempose.atomic import atomic_write_bytes
+from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, run_cli
 from mempose.eval.iou import IOU_VARIANTS
 from mempose.eval.metrics import TABLE_COLUMNS, ResultFormatError, evaluate, validate_result
 from mempose.safe_pickle import DataPickleError, load_data_pickle
@@ -52,7 +54,7 @@ def _dicts_in(path: Path, payload: Any) -> list[tuple[str, Any]]:
 
 
 def load_results(
-    path: str | Path, skip_bad: bool = False, report: Callable[[str], None] | None = None
+    path: str | Path, skip_bad: bool = False, report: Callable[[str], None] | None = None, progress: bool = False
 ) -> tuple[list[dict], list[str]]:
     """Read and validate result pickles.
 
@@ -60,6 +62,7 @@ def load_results(
         path: a directory (every ``*.pkl`` below it, sorted by path) or one pickle file.
         skip_bad: report and skip an unreadable file or an invalid dict instead of raising.
         report: where skip messages go (default: stderr).
+        progress: draw a bar over the files on stderr.
 
     Returns:
         ``(results, sources)``: the valid dicts, unmodified, and a name for each
@@ -81,6 +84,10 @@ def load_results(
         raise ResultFormatError(f"{path}: no such file or directory")
 
     results, sources = [], []
+    if progress:
+        from tqdm import tqdm
+
+        files = tqdm(files, desc="pickles", unit="file", dynamic_ncols=True, file=sys.stderr)
     for file in files:
         try:
             entries = _dicts_in(file, _read_pickle(file))
@@ -131,9 +138,12 @@ def table_to_json(table: dict) -> dict:
             "per_class": {name: clean(row) for name, row in table["per_class"].items()}}
 
 
+PROG = "mempose-eval"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mempose-eval",
+    parser = OneLineParser(
+        prog=PROG,
         description="REAL275 / CAMERA25 evaluation of NOCS-format result pickles (NOCS / AG-Pose protocol).",
     )
     parser.add_argument("results", help="directory searched recursively for *.pkl, or one result pickle")
@@ -141,11 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write the table (percent, NaN as null) to this JSON file")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     parser.add_argument("--iou", choices=IOU_VARIANTS, default="original",
-                        help="3D IoU: 'original' = the reference per-corner IoU of published tables "
-                             "(default); 'corrected' = camera-frame axis-aligned IoU (CATRE). "
-                             "Pose columns are the same under both")
+                        help="3D IoU: 'original' = the reference per-corner IoU of published tables; "
+                             "'corrected' = camera-frame axis-aligned IoU (CATRE); the pose columns are the "
+                             "same under both")
     parser.add_argument("--skip-bad", action="store_true",
                         help="report and skip unreadable pickles and invalid result dicts")
+    add_output_flags(parser)
+    add_version(parser)
     return parser
 
 
@@ -157,23 +169,23 @@ def _check_json_out(out: Path, overwrite: bool) -> None:
         raise ResultFormatError(f"--json {out}: exists; pass --overwrite to replace it")
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.json_out is not None:
             _check_json_out(Path(args.json_out), args.overwrite)
-        results, sources = load_results(args.results, skip_bad=args.skip_bad)
+        results, sources = load_results(args.results, skip_bad=args.skip_bad, progress=progress_enabled(args))
         evaluation = evaluate(results, iou=args.iou, sources=sources)
     except ResultFormatError as exc:
-        print(f"mempose-eval: error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"error: {exc}") from None
 
-    iou_label = "original (NOCS reference)" if args.iou == "original" else "corrected (axis-aligned, CATRE)"
-    print(
-        f"{evaluation['num_images']} images evaluated ({evaluation['num_empty_images']} without GT or "
-        f"predictions skipped), {evaluation['num_gt_instances']} GT instances, "
-        f"{evaluation['num_pred_instances']} predictions; 3D IoU: {iou_label}; AP in %\n"
-    )
+    if not args.quiet:
+        iou_label = "original (NOCS reference)" if args.iou == "original" else "corrected (axis-aligned, CATRE)"
+        print(
+            f"{evaluation['num_images']} images evaluated ({evaluation['num_empty_images']} without GT or "
+            f"predictions skipped), {evaluation['num_gt_instances']} GT instances, "
+            f"{evaluation['num_pred_instances']} predictions; 3D IoU: {iou_label}; AP in %\n"
+        )
     print(format_table(evaluation))
     if args.json_out is not None:
         out = Path(args.json_out)
@@ -181,9 +193,12 @@ def main(argv: list[str] | None = None) -> int:
             text = json.dumps(table_to_json(evaluation["table"]), indent=2, allow_nan=False) + "\n"
             atomic_write_bytes(out, text.encode())
         except OSError as exc:
-            print(f"mempose-eval: error: cannot write {out}: {exc}", file=sys.stderr)
-            return 2
+            raise UsageError(f"error: cannot write {out}: {exc}") from None
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":
