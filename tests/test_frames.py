@@ -359,8 +359,9 @@ def test_read_simple_frame(tmp_path):
     assert frame.instances == [Instance(1, "mug", (10, 30, 20, 50), 1.0), Instance(2, "bowl", (100, 200, 150, 260), 1.0)]
     assert len(frame.warnings) == 1 and "instance id 3 has no label" in frame.warnings[0]
     assert frame.gt is None
-    other = read_simple_frame(tmp_path, "000001")  # per-frame labels win over labels.json
-    assert [(i.instance_id, i.category) for i in other.instances] == [(2, "laptop"), (3, "can")]
+    other = read_simple_frame(tmp_path, "000001")  # per-frame labels merge over labels.json, winning per id
+    assert [(i.instance_id, i.category) for i in other.instances] == [(1, "mug"), (2, "laptop"), (3, "can")]
+    assert other.warnings == []
     custom = Intrinsics(500.0, 500.0, 300.0, 200.0)
     assert read_simple_frame(tmp_path, "000000", intrinsics=custom).intrinsics == custom
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 import shutil
 import zlib
 from pathlib import Path
@@ -286,3 +287,73 @@ def test_usage_errors_and_bad_model_dir(model_dir, nocs_frames, tmp_path, capsys
     assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--no-progress"]) == 0
     assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--no-progress"]) == 2
     assert len(read_jsonl(out / "poses.jsonl")) == 4  # the earlier run's output was not clobbered
+
+
+def test_run_poses_equal_predictor_predict_with_the_frame_seed(model_dir, nocs_frames, tmp_path):
+    """mempose-run is Predictor.predict per frame with seed=(--seed, crc32(frame name)), label boxes as crops."""
+    from mempose import Predictor
+    from mempose.runtime.predictor import InstanceMask
+
+    out = tmp_path / "out"
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--seed", "3",
+                     "--no-progress"]) == 0
+    predictor = Predictor(model_dir, seed=3)
+    for record in reversed(read_jsonl(out / "poses.jsonl")):  # another order: each frame's poses are its own
+        frame = read_nocs_frame(nocs_frames, record["frame"])
+        items = [InstanceMask(frame.mask_of(i), i.category, i.score, i.instance_id, i.bbox) for i in frame.instances]
+        poses = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, items,
+                                  seed=(3, zlib.crc32(record["frame"].encode())))
+        assert [o["instance_id"] for o in record["objects"]] == [p.instance_id for p in poses]
+        for obj, pose in zip(record["objects"], poses):
+            assert obj["status"] == "ok" and pose.ok
+            for key in ("R", "t", "size", "T", "sRT"):
+                np.testing.assert_array_equal(np.array(obj[key]), getattr(pose, key), err_msg=key)
+
+
+def test_every_line_records_its_files_camera_and_both_pose_forms(model_dir, nocs_frames, tmp_path):
+    from mempose.runtime.run import build_parser
+
+    out = tmp_path / "out"
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(out), "--no-progress",
+                     "--max-depth", "2.5"]) == 0
+    for record in read_jsonl(out / "poses.jsonl"):
+        stem = record["frame"]
+        assert record["files"] == {"color": f"{stem}_color.png", "depth": f"{stem}_depth.png",
+                                   "mask": f"{stem}_mask.png", "label": f"{stem}_label.pkl"}
+        assert all((nocs_frames / path).is_file() for path in record["files"].values())
+        frame = read_nocs_frame(nocs_frames, stem)
+        assert record["intrinsics"] == frame.intrinsics.to_dict() and record["depth_scale"] == 0.001
+        assert record["warnings"] == []
+        assert "sampling" in record["timing_ms"] and "fps" not in record["timing_ms"]
+        for obj in record["objects"]:
+            rigid = np.array(obj["T"])
+            np.testing.assert_array_equal(rigid[:3, :3], obj["R"])
+            np.testing.assert_array_equal(rigid[:3, 3], obj["t"])
+            np.testing.assert_array_equal(rigid[3], [0, 0, 0, 1])
+    summary = json.loads((out / "summary.json").read_text())
+    assert "sampling" in summary["median_ms"] and "fps" not in summary["median_ms"]
+    options = {action.dest for action in build_parser()._actions if action.dest != "help"}
+    assert set(summary["settings"]) == options  # every option's value
+    assert summary["settings"]["max_depth"] == 2.5 and summary["max_depth"] == 2.5
+    assert summary["warnings"] == 0
+
+
+def test_help_shows_every_default_and_choice_without_markup(capsys):
+    from mempose.runtime.run import build_parser
+
+    with pytest.raises(SystemExit) as done:
+        run_main(["--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and text.startswith("usage: mempose-run")
+    entries = {entry.split()[0].rstrip(","): " ".join(entry.split())
+               for entry in re.split(r"\n  (?=-)", text.split("options:", 1)[1]) if entry.strip()}
+    for action in build_parser()._actions:
+        if action.dest == "help":
+            continue
+        entry = entries[action.option_strings[0]]
+        assert action.help and len(entry.split()) > 2, action.dest
+        if action.choices:
+            assert all(str(choice) in entry for choice in action.choices), entry
+        if action.default not in (None, False):
+            assert f"(default: {action.default})" in entry, entry

@@ -161,3 +161,110 @@ def test_memory_checkpoint_holds_the_bank_and_noise_state_of_its_lines(tiny_mode
     assert all(np.array_equal(saved[key], arrays[key]) for key in arrays)
     model_bank = MemoryBank.load(tiny_model_dir / "memory_bank.npz").state()["bank"]
     assert not np.array_equal(arrays["bank"], model_bank)  # the memory was really updated
+
+
+# ------------------------------------------------------------------------------- memory across runs
+def frames_of_scene(frames: Path, target: Path, keep: str) -> Path:
+    """A copy of the frames holding one scene only (the stems stay those of the full folder)."""
+    shutil.copytree(frames, target)
+    for scene in (target / "test").iterdir():
+        if scene.is_dir() and scene.name != keep:
+            shutil.rmtree(scene)
+    return target
+
+
+def predictor_poses(predictor, images: Path) -> list[list[np.ndarray]]:
+    """Predictor.predict over the frames of ``images`` in mempose-run's order, with its seed rule."""
+    import zlib
+
+    from mempose.data.frames import find_nocs_frames, read_nocs_frame
+    from mempose.runtime.predictor import InstanceMask
+
+    out = []
+    for stem in find_nocs_frames(images):
+        frame = read_nocs_frame(images, stem)
+        items = [InstanceMask(frame.mask_of(i), i.category, i.score, i.instance_id, i.bbox) for i in frame.instances]
+        poses = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=(0, zlib.crc32(stem.encode())))
+        out.append([p.T for p in poses])
+    return out
+
+
+def run_poses(out: Path) -> list[list[np.ndarray]]:
+    return [[np.array(o["T"]) for o in r["objects"]] for r in strict_json_lines(out / "poses.jsonl")]
+
+
+def test_a_saved_bank_loads_back_with_memory(tiny_model_dir, frames, tmp_path):
+    from mempose import Predictor
+
+    first = frames_of_scene(frames, tmp_path / "first", "scene_1")
+    second = frames_of_scene(frames, tmp_path / "second", "scene_2")
+    bank = tmp_path / "bank.npz"
+    assert run_main(run_args(tiny_model_dir, first, tmp_path / "out1", "--update-memory",
+                             "--save-memory", str(bank))) == 0
+    # The bank is what a Predictor holds after the same frames.
+    continuing = Predictor(tiny_model_dir, memory="update", seed=0)
+    predictor_poses(continuing, first)
+    saved = MemoryBank.load(bank).state()
+    assert all(np.array_equal(saved[k], v) for k, v in continuing.session.bank.state().items())
+
+    # Frozen: the second run reads the carried bank, as a Predictor started from it does.
+    assert run_main(run_args(tiny_model_dir, second, tmp_path / "out2", "--memory", str(bank))) == 0
+    summary = strict_json_file(tmp_path / "out2" / "summary.json")
+    assert summary["memory"] == str(bank) and summary["settings"]["memory"] == str(bank)
+    carried = predictor_poses(Predictor(tiny_model_dir, memory_bank=bank, seed=0), second)
+    for got, want in zip(run_poses(tmp_path / "out2"), carried, strict=True):
+        assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert run_main(run_args(tiny_model_dir, second, tmp_path / "out_model_bank")) == 0
+    assert any(not np.array_equal(g, m) for got, model in zip(run_poses(tmp_path / "out2"),
+                                                              run_poses(tmp_path / "out_model_bank"))
+               for g, m in zip(got, model))  # the carried bank is what made the difference
+
+    # Updating on: it goes on updating the carried bank (the noise generator restarts from --seed).
+    assert run_main(run_args(tiny_model_dir, second, tmp_path / "out3", "--memory", str(bank), "--update-memory",
+                             "--save-memory", str(tmp_path / "bank2.npz"))) == 0
+    updating = Predictor(tiny_model_dir, memory="update", memory_bank=bank, seed=0)
+    for got, want in zip(run_poses(tmp_path / "out3"), predictor_poses(updating, second), strict=True):
+        assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert all(np.array_equal(MemoryBank.load(tmp_path / "bank2.npz").state()[k], v)
+               for k, v in updating.session.bank.state().items())
+
+    # A resume must start from the same bank file.
+    (tmp_path / "bank_copy.npz").write_bytes(bank.read_bytes())
+    before = snapshot(tmp_path)
+    assert run_main(run_args(tiny_model_dir, second, tmp_path / "out2", "--resume")) == 2
+    assert run_main(run_args(tiny_model_dir, second, tmp_path / "out2", "--resume", "--memory",
+                             str(tmp_path / "bank_copy.npz"))) == 2
+    assert_unchanged(before, tmp_path)
+
+
+def test_a_bank_that_does_not_fit_the_model_is_refused(tiny_model_dir, frames, tmp_path, capsys):
+    model_bank = MemoryBank.load(tiny_model_dir / "memory_bank.npz")
+    state = model_bank.state()
+    banks = {
+        "missing": (tmp_path / "nowhere.npz", "memory bank file not found"),
+        "damaged": (tmp_path / "damaged.npz", "checksum mismatch"),
+        "other shape": (tmp_path / "short.npz", "does not match the manifest's"),
+        "other categories": (tmp_path / "renamed.npz", "do not match the manifest's"),
+        "other strategy": (tmp_path / "fifo.npz", "is not the model's"),
+        "not a bank": (tmp_path / "user.npz", "not a readable npz archive"),
+    }
+    raw = io.BytesIO()
+    np.savez(raw, bank=state["bank"] + 1, fill=state["fill"], fifo_ptr=state["fifo_ptr"],
+             metadata=np.array(json.dumps(model_bank.metadata())))
+    banks["damaged"][0].write_bytes(raw.getvalue())
+    settings = dict(gumbel_scale=model_bank.gumbel_scale, topk=model_bank.topk)
+    MemoryBank(state["bank"][:, :-1], np.minimum(state["fill"], state["bank"].shape[1] - 1),
+               np.zeros_like(state["fifo_ptr"]), strategy=model_bank.strategy, categories=model_bank.categories,
+               **settings).save(banks["other shape"][0])
+    MemoryBank(state["bank"], state["fill"], state["fifo_ptr"], strategy=model_bank.strategy,
+               categories=[f"x{k}" for k in range(len(model_bank.categories))], **settings).save(banks["other categories"][0])
+    other_strategy = "fifo" if model_bank.strategy != "fifo" else "merge"
+    MemoryBank(state["bank"], state["fill"], state["fifo_ptr"], strategy=other_strategy,
+               categories=model_bank.categories, **settings).save(banks["other strategy"][0])
+    banks["not a bank"][0].write_bytes(b"the user's own file")
+    for case, (path, reason) in banks.items():
+        before = snapshot(tmp_path)
+        assert run_main(run_args(tiny_model_dir, frames, tmp_path / "out", "--memory", str(path))) == 2, case
+        line = one_line(capsys.readouterr().err)
+        assert reason in line and (str(path) in line or "--memory" in line), (case, line)
+        assert_unchanged(before, tmp_path)

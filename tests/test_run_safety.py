@@ -366,7 +366,7 @@ def test_a_bank_of_huge_values_gives_object_errors_and_strict_json(tiny_model_di
     assert run_main(run_args(model, frames, out)) == 1
     records = strict_json_lines(out / "poses.jsonl")  # no NaN / Infinity token anywhere
     objects = [o for r in records for o in r["objects"]]
-    assert objects and all(o["status"] == "error" and o["error"].startswith("non-finite pose (") for o in objects)
+    assert objects and all(o["status"] == "error" and o["error"].startswith("non-finite pose") for o in objects)
     assert all("t" not in o for o in objects)
     assert all(r["status"] == "error" and "non-finite pose" in r["error"] for r in records)
     summary = strict_json_file(out / "summary.json")
@@ -408,7 +408,8 @@ def test_max_pixels_refuses_larger_frames_from_their_header(tiny_model_dir, fram
 # ---------------------------------------------------------------------------- a frame of 300 objects
 CROWD_OBJECTS = 300
 # Peak RSS of mempose-run on that frame with the tiny model, measured here (2 cores, onnxruntime 1.32):
-# --max-batch 8: 1.15 GB, 16 (the default): 1.35 GB, 32: 1.75 GB, 64: 2.54 GB, all 300 at once: 5.06 GB.
+# --max-batch 8 (the default, session.DEFAULT_MAX_BATCH): 1.15 GB, 16: 1.35 GB, 32: 1.75 GB, 64: 2.54 GB, all 300
+# at once: 5.06 GB.
 CROWD_RSS_BOUND_MB = 2000
 
 
@@ -455,3 +456,34 @@ def test_a_frame_of_300_objects_runs_in_bounded_memory(tiny_model_dir, tmp_path)
     (record,) = strict_json_lines(out / "poses.jsonl")
     assert len(record["objects"]) == CROWD_OBJECTS and all(o["status"] == "ok" for o in record["objects"])
     assert rss_mb < CROWD_RSS_BOUND_MB, f"peak RSS {rss_mb:.0f} MB"
+
+
+# ------------------------------------------------------------------------------ the console script
+def _cli_child(args: list[str]) -> subprocess.CompletedProcess:
+    """``mempose-run``'s console-script function in a fresh process; prints the global pool's size last."""
+    code = ("import sys; from mempose.runtime import ort_env, run; "
+            f"sys.argv = ['mempose-run', *{args!r}]; status = run.cli(); "
+            "print('pool', ort_env.global_pool_threads()); raise SystemExit(status)")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=CHILD_TIMEOUT_S)
+
+
+def test_the_console_script_makes_the_global_pool_of_threads(tiny_model_dir, frames, tmp_path):
+    one = _one_frame_copy(frames, tmp_path / "one")
+    done = _cli_child(run_args(tiny_model_dir, one, tmp_path / "out", "--threads", "1"))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "pool 1"
+    assert len(strict_json_lines(tmp_path / "out" / "poses.jsonl")) == 1
+    for bad, reason in (("0", "--threads must be at least 1"), ("abc", "invalid int value")):
+        before = snapshot(tmp_path)
+        done = _cli_child(run_args(tmp_path / "no_model", one, tmp_path / "out2", "--threads", bad))
+        assert done.returncode == 2 and reason in one_line(done.stderr)
+        assert done.stdout.splitlines()[-1] == "pool None"  # refused before any pool or session
+        assert_unchanged(before, tmp_path)
+
+
+def test_main_in_process_makes_no_global_pool(tiny_model_dir, frames, tmp_path):
+    from mempose.runtime.ort_env import global_pool_threads
+
+    one = _one_frame_copy(frames, tmp_path / "one")
+    assert run_main(run_args(tiny_model_dir, one, tmp_path / "out", "--threads", "1")) == 0
+    assert global_pool_threads() is None

@@ -36,8 +36,9 @@ from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from mempose.data.preprocess import CAMERA25, REAL275, Intrinsics
-from mempose.model.config import NOCS_CATEGORIES
+from mempose.conventions import (CAMERA25_INTRINSICS, DEFAULT_DEPTH_SCALE, NOCS_CATEGORIES, REAL275_INTRINSICS,
+                                  Intrinsics)
+from mempose.data.detections import DetectionError, read_detections
 from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
 __all__ = [
@@ -54,6 +55,7 @@ __all__ = [
     "find_simple_frames",
     "guess_nocs_intrinsics",
     "read_nocs_coord",
+    "read_camera_file",
     "read_nocs_frame",
     "read_simple_frame",
 ]
@@ -62,7 +64,6 @@ CAMERA_NO_DEPTH = 32001  # value of the CAMERA 3-channel depth encoding that mea
 NOCS_BACKGROUND = 255  # background value of NOCS _mask.png
 _COLOR_EXTS = (".png", ".jpg", ".jpeg")
 _LABEL_KEYS = ("instance_ids", "class_ids", "bboxes", "translations", "rotations", "scales", "sizes")
-DEFAULT_DEPTH_SCALE = 0.001  # simple layout: metres per uint16 depth unit when camera.json gives none
 
 # 32 megapixels: 2.6x the largest RGB-D colour stream (Azure Kinect, 4096x3072 = 12.6 MP; RealSense and
 # Orbbec colour streams are at most 8.3 MP, their depth streams 1 MP), while a decoded frame costs about
@@ -104,6 +105,9 @@ class Frame:
         instance_masks: per-instance (H, W) bool masks by instance id when they come from
             segmentation results (they may overlap); None when ``instance_mask`` is authoritative.
         warnings: things a caller may want to log (e.g. mask ids without a label).
+        depth_scale: metres per unit applied to the stored depth (None: the file held float metres).
+        files: the files the frame was read from by role (``color``, ``depth``, ``mask``, ``labels``,
+            ``label``, ``segmentation``, ``detections``; only those used).
     """
 
     path: str
@@ -115,6 +119,8 @@ class Frame:
     gt: dict[str, Any] | None = None
     instance_masks: dict[int, np.ndarray] | None = None
     warnings: list[str] = field(default_factory=list)
+    depth_scale: float | None = None
+    files: dict[str, Path] = field(default_factory=dict)
 
     def mask_of(self, instance: Instance | int) -> np.ndarray:
         """(H, W) bool mask of an instance (an :class:`Instance` or its id)."""
@@ -260,22 +266,22 @@ def _to_rgb(image: np.ndarray, path: Path) -> np.ndarray:
     raise FrameError(f"{path}: colour image must have 1, 3 or 4 channels, got shape {image.shape}")
 
 
-def decode_nocs_depth(image: np.ndarray, path: Path | str = "<depth>") -> np.ndarray:
+def decode_nocs_depth(image: np.ndarray, path: Path | str = "<depth>",
+                      depth_scale: float = DEFAULT_DEPTH_SCALE) -> np.ndarray:
     """NOCS ``_depth.png`` (as decoded by OpenCV) -> (H, W) float32 metres.
 
-    uint16 single channel: millimetres. 8-bit 3-channel (CAMERA encoding): ``G * 256 + low`` where
+    uint16 single channel: ``depth_scale`` metres per unit (NOCS: millimetres). 8-bit 3-channel (CAMERA encoding): ``G * 256 + low`` where
     G is channel 1 and the low byte is **channel 2** of the BGR array (what NOCS, SPD, DPDN and AG-Pose
     ``load_depth`` read: ``depth[:, :, 1] * 256 + depth[:, :, 2]``); the value 32001 means no depth.
     """
     if image.ndim == 2 and image.dtype == np.uint16:
-        millimetres = image.astype(np.float32)
-    elif image.ndim == 3 and image.shape[2] >= 3 and image.dtype == np.uint8:
+        return image.astype(np.float32) * np.float32(depth_scale)
+    if image.ndim == 3 and image.shape[2] >= 3 and image.dtype == np.uint8:
         encoded = image[:, :, 1].astype(np.int32) * 256 + image[:, :, 2].astype(np.int32)
         millimetres = np.where(encoded == CAMERA_NO_DEPTH, 0, encoded).astype(np.float32)
-    else:
-        raise FrameError(f"{path}: depth must be uint16 single-channel millimetres or the CAMERA 8-bit "
-                         f"3-channel encoding, got shape {image.shape} dtype {image.dtype}")
-    return millimetres / np.float32(1000.0)
+        return millimetres / np.float32(1000.0)
+    raise FrameError(f"{path}: depth must be uint16 single-channel millimetres or the CAMERA 8-bit "
+                     f"3-channel encoding, got shape {image.shape} dtype {image.dtype}")
 
 
 def _check_depth(depth_m: np.ndarray, path: Path) -> np.ndarray:
@@ -292,8 +298,10 @@ def _check_depth(depth_m: np.ndarray, path: Path) -> np.ndarray:
 def _check_same_size(parts: Sequence[tuple[Path, np.ndarray]]) -> None:
     sizes = {tuple(array.shape[:2]) for _, array in parts}
     if len(sizes) > 1:
-        listing = ", ".join(f"{p.name} {a.shape[0]}x{a.shape[1]}" for p, a in parts)
-        raise FrameError(f"{parts[0][0].parent}: frames of mismatching sizes (HxW): {listing}")
+        # Each file with its folder (the simple layout's parts share their name: color/0.png, depth/0.png).
+        root = Path(os.path.commonpath([p.parent.parent for p, _ in parts]))
+        listing = ", ".join(f"{p.relative_to(root).as_posix()} {a.shape[0]}x{a.shape[1]}" for p, a in parts)
+        raise FrameError(f"{root}: frames of mismatching sizes (HxW): {listing}")
 
 
 def _mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
@@ -362,12 +370,12 @@ def guess_nocs_intrinsics(root: str | os.PathLike, stem: str = "") -> Intrinsics
     root = Path(root)
     camera_file = root / "camera.json"
     if camera_file.is_file():
-        return _read_camera_file(camera_file, need_intrinsics=True)[0]
+        return read_camera_file(camera_file)[0]
     synth = _synth_intrinsics(root, stem)
     if synth is not None:
         return synth
     parts = [p.lower() for p in (root.resolve() / stem).parts]
-    return CAMERA25 if "camera" in parts else REAL275
+    return CAMERA25_INTRINSICS if "camera" in parts else REAL275_INTRINSICS
 
 
 def find_nocs_frames(root: str | os.PathLike, segmentation: Mapping[str, Any] | None = None) -> list[str]:
@@ -636,14 +644,19 @@ def read_nocs_frame(
     intrinsics: Intrinsics | None = None,
     categories: Sequence[str] = NOCS_CATEGORIES,
     max_pixels: int = MAX_IMAGE_PIXELS,
+    depth_scale: float | None = None,
+    detections: str | os.PathLike | None = None,
+    category_names: Mapping[int, str] | None = None,
 ) -> Frame:
     """Read one NOCS-layout frame.
 
     Instances come from ``segmentation`` when given (a ``results_*.pkl`` path or its loaded dict:
     pred_masks / pred_class_ids / pred_scores / pred_bboxes, masks kept per instance), else from
     ``<stem>_label.pkl`` (ground-truth instances with the masks of ``_mask.png``), else from
-    ``<stem>_meta.txt`` (boxes from the mask). ``gt`` is the label (or, without one, the results
-    pickle's ``gt_*`` fields in the label schema).
+    ``<stem>_meta.txt`` (boxes from the mask). With ``detections`` (a COCO-results JSON file,
+    :mod:`mempose.data.detections`) the instances are its records (ids 1.. in file order, boxes from
+    the masks). ``gt`` is the label (or, without one, the results pickle's ``gt_*`` fields in the label
+    schema).
 
     Args:
         root: dataset root; files are ``root/<stem>_color.png`` etc.
@@ -652,6 +665,11 @@ def read_nocs_frame(
         intrinsics: the camera; None -> :func:`guess_nocs_intrinsics`.
         categories: category names by 0-indexed id (NOCS class_id = index + 1).
         max_pixels: images with more pixels are refused from their header, before decoding.
+        depth_scale: metres per unit of a uint16 ``_depth.png``; None: ``root/camera.json``'s
+            depth_scale when it has one, else 0.001 (NOCS: millimetres). The CAMERA 3-channel encoding
+            is always millimetres.
+        detections: this frame's detections file, or None.
+        category_names: id -> name for detections that give ``category_id`` only.
 
     Raises:
         FrameError: a file is missing, unreadable, of the wrong type or size, or names an unknown
@@ -665,12 +683,20 @@ def read_nocs_frame(
     label_path = root / f"{stem}_label.pkl"
     meta_path = root / f"{stem}_meta.txt"
 
+    if depth_scale is None:
+        camera_path = root / "camera.json"
+        depth_scale = read_camera_file(camera_path, need_intrinsics=False)[1] if camera_path.is_file() else None
+    depth_scale = DEFAULT_DEPTH_SCALE if depth_scale is None else depth_scale
     rgb = _to_rgb(_read_image(color_path, "colour", max_pixels), color_path)
-    depth_m = _check_depth(decode_nocs_depth(_read_image(depth_path, "depth", max_pixels), depth_path), depth_path)
+    raw_depth = _read_image(depth_path, "depth", max_pixels)
+    depth_m = _check_depth(decode_nocs_depth(raw_depth, depth_path, depth_scale), depth_path)
+    if raw_depth.ndim == 3:
+        depth_scale = 0.001  # the CAMERA encoding is millimetres
     parts = [(color_path, rgb), (depth_path, depth_m)]
+    files = {"color": color_path, "depth": depth_path}
 
     instance_mask = None
-    if segmentation is None or mask_path.is_file():
+    if (segmentation is None and detections is None) or mask_path.is_file():
         raw_mask = _read_image(mask_path, "mask", max_pixels)
         if raw_mask.ndim == 3:
             if raw_mask.shape[2] < 3:
@@ -681,17 +707,27 @@ def read_nocs_frame(
         instance_mask = raw_mask.astype(np.int32)
         instance_mask[instance_mask == NOCS_BACKGROUND] = 0
         parts.append((mask_path, instance_mask))
+        files["mask"] = mask_path
     _check_same_size(parts)
     image_hw = rgb.shape[:2]
 
     gt = _normalise_label(_load_pickle(label_path, "label"), label_path, categories) if label_path.is_file() else None
+    if label_path.is_file():
+        files["label"] = label_path
     instance_masks = None
-    if segmentation is not None:
+    if detections is not None:
+        instances, instance_masks, combined = _instances_from_detections(Path(detections), image_hw, categories,
+                                                                         category_names)
+        files["detections"] = Path(detections)
+        if instance_mask is None:
+            instance_mask = combined
+    elif segmentation is not None:
         if isinstance(segmentation, Mapping):
             seg, source = segmentation, f"{stem} (segmentation results)"
         else:
             source = Path(segmentation)
             seg = _load_pickle(source, "segmentation results")
+            files["segmentation"] = source
         instances, instance_masks, combined = _instances_from_segmentation(seg, source, stem, image_hw, categories)
         if instance_mask is None:
             instance_mask = combined
@@ -707,7 +743,7 @@ def read_nocs_frame(
     if intrinsics is None:
         intrinsics = guess_nocs_intrinsics(root, stem)
     return Frame(path=stem, rgb=rgb, depth_m=depth_m, instance_mask=instance_mask, instances=instances,
-                 intrinsics=intrinsics, gt=gt, instance_masks=instance_masks)
+                 intrinsics=intrinsics, gt=gt, instance_masks=instance_masks, depth_scale=depth_scale, files=files)
 
 
 def read_nocs_coord(root: str | os.PathLike, stem: str,
@@ -760,20 +796,24 @@ def _finite_number(value: Any) -> bool:
         return False
 
 
-def _read_camera_file(path: Path, need_intrinsics: bool) -> tuple[Intrinsics | None, float]:
-    """(intrinsics or None when not needed, depth_scale) of a ``camera.json``; FrameError naming the field.
+def read_camera_file(path: str | os.PathLike, need_intrinsics: bool = True) -> tuple[Intrinsics | None, float | None]:
+    """(intrinsics, depth_scale) of a camera JSON file (``camera.json``, ``mempose-run --camera``).
 
-    fx, fy must be positive finite JSON numbers, cx, cy finite ones, depth_scale (optional, default
-    :data:`DEFAULT_DEPTH_SCALE`) positive and finite.
+    fx, fy must be positive finite JSON numbers, cx, cy finite ones (None when not ``need_intrinsics``:
+    then they are not read); depth_scale, metres per unit of uint16 depth, is optional (None when
+    absent: the caller's default applies) and positive and finite when given. FrameError names the
+    field.
     """
+    path = Path(path)
     camera = _read_json(path, "camera file")
     if not isinstance(camera, Mapping):
         raise FrameError(f"{path}: must be a JSON object with fx, fy, cx, cy, depth_scale")
     depth_scale = camera.get("depth_scale", DEFAULT_DEPTH_SCALE)
     if not _finite_number(depth_scale) or depth_scale <= 0:
         raise FrameError(f"{path}: depth_scale must be a positive finite number, got {depth_scale!r}")
+    depth_scale = float(depth_scale) if "depth_scale" in camera else None
     if not need_intrinsics:
-        return None, float(depth_scale)
+        return None, depth_scale
     for key in ("fx", "fy", "cx", "cy"):
         if key not in camera:
             raise FrameError(f"{path}: lacks {key} (needs numeric fx, fy, cx, cy)")
@@ -781,7 +821,7 @@ def _read_camera_file(path: Path, need_intrinsics: bool) -> tuple[Intrinsics | N
             raise FrameError(f"{path}: {key} must be a finite number, got {camera[key]!r}")
         if key in ("fx", "fy") and camera[key] <= 0:
             raise FrameError(f"{path}: {key} must be positive, got {camera[key]!r}")
-    return Intrinsics.from_mapping(camera), float(depth_scale)
+    return Intrinsics.from_mapping(camera), depth_scale
 
 
 def _read_labels_file(path: Path, categories: Sequence[str]) -> dict[int, str]:
@@ -817,7 +857,7 @@ def check_simple_layout(root: str | os.PathLike, intrinsics: Intrinsics | None =
     root = Path(root)
     camera_path = root / "camera.json"
     if camera_path.is_file():
-        _read_camera_file(camera_path, need_intrinsics=intrinsics is None)
+        read_camera_file(camera_path, need_intrinsics=intrinsics is None)
     elif intrinsics is None:
         raise FrameError(f"{camera_path}: missing camera file (fx, fy, cx, cy, depth_scale)")
     labels_path = root / "labels.json"
@@ -839,14 +879,21 @@ def read_simple_frame(
     intrinsics: Intrinsics | None = None,
     categories: Sequence[str] = NOCS_CATEGORIES,
     max_pixels: int = MAX_IMAGE_PIXELS,
+    depth_scale: float | None = None,
+    detections: str | os.PathLike | None = None,
+    category_names: Mapping[int, str] | None = None,
 ) -> Frame:
     """Read one frame of the simple layout (``color/``, ``depth/``, ``masks/``, ``camera.json``).
 
-    Depth ``depth/<name>.png`` is uint16 with metres = value * ``depth_scale`` (camera.json, default
-    0.001); ``depth/<name>.tiff`` (float32 metres, NaN = none) is accepted too. Masks are 8/16-bit
-    ids with 0 = background. Labels ``{"id": "category"}`` come from ``labels/<name>.json``, else
-    ``labels.json``; instances are the labelled ids present in the mask, in id order (unlabelled
-    ids are skipped and reported in ``Frame.warnings``).
+    Depth ``depth/<name>.png`` is uint16 with metres = value * depth_scale (the ``depth_scale``
+    argument, else camera.json's, else 0.001); ``depth/<name>.tiff`` (float32 metres, NaN = none) is
+    accepted too. Depth must be registered to the colour image and the intrinsics are the colour
+    camera's. Masks are 8/16-bit ids with 0 = background. Labels ``{"id": "category"}``:
+    ``labels.json`` applies to every frame and ``labels/<name>.json`` is merged over it (the per-frame
+    file wins for the ids it names). Instances are the labelled ids present in the mask, in id order;
+    unlabelled ids are skipped and reported in ``Frame.warnings``. With ``detections`` (a COCO-results
+    JSON file, :mod:`mempose.data.detections`) the instances come from it instead and masks/labels are
+    not read.
 
     Args:
         root: the capture folder.
@@ -854,17 +901,23 @@ def read_simple_frame(
         intrinsics: overrides the fx, fy, cx, cy of camera.json (which may then be absent).
         categories: the category names labels may use.
         max_pixels: images with more pixels are refused from their header, before decoding.
+        depth_scale: metres per unit of uint16 depth; overrides camera.json's.
+        detections: this frame's detections file, or None.
+        category_names: id -> name for detections that give ``category_id`` only.
 
     camera.json and labels files are checked as :func:`check_simple_layout` describes.
     """
     root = Path(root)
     camera_path = root / "camera.json"
-    depth_scale = DEFAULT_DEPTH_SCALE
     if camera_path.is_file():
-        camera_intrinsics, depth_scale = _read_camera_file(camera_path, need_intrinsics=intrinsics is None)
+        camera_intrinsics, camera_scale = read_camera_file(camera_path, need_intrinsics=intrinsics is None)
         intrinsics = intrinsics or camera_intrinsics
+        if depth_scale is None:
+            depth_scale = camera_scale
     elif intrinsics is None:
         raise FrameError(f"{camera_path}: missing camera file (fx, fy, cx, cy, depth_scale)")
+    if depth_scale is None:
+        depth_scale = DEFAULT_DEPTH_SCALE
 
     color_path = _first_existing(root / "color", name, _COLOR_EXTS, "colour")
     rgb = _to_rgb(_read_image(color_path, "colour", max_pixels), color_path)
@@ -874,11 +927,20 @@ def read_simple_frame(
     if raw_depth.ndim == 2 and raw_depth.dtype == np.uint16:
         depth_m = raw_depth.astype(np.float32) * np.float32(depth_scale)
     elif raw_depth.ndim == 2 and raw_depth.dtype == np.float32 and depth_path.suffix.lower() != ".png":
-        depth_m = raw_depth
+        depth_m, depth_scale = raw_depth, None
     else:
         raise FrameError(f"{depth_path}: depth must be a uint16 single-channel PNG (or a float32 TIFF in "
                          f"metres), got shape {raw_depth.shape} dtype {raw_depth.dtype}")
     depth_m = _check_depth(depth_m, depth_path)
+    files = {"color": color_path, "depth": depth_path}
+
+    if detections is not None:
+        _check_same_size([(color_path, rgb), (depth_path, depth_m)])
+        instances, instance_masks, instance_mask = _instances_from_detections(
+            Path(detections), rgb.shape[:2], categories, category_names)
+        files["detections"] = Path(detections)
+        return Frame(path=name, rgb=rgb, depth_m=depth_m, instance_mask=instance_mask, instances=instances,
+                     intrinsics=intrinsics, instance_masks=instance_masks, depth_scale=depth_scale, files=files)
 
     mask_path = _first_existing(root / "masks", name, (".png",), "mask")
     raw_mask = _read_image(mask_path, "mask", max_pixels)
@@ -891,21 +953,53 @@ def read_simple_frame(
         raise FrameError(f"{mask_path}: mask must be 8- or 16-bit instance ids, got {raw_mask.dtype}")
     instance_mask = raw_mask.astype(np.int32)
     _check_same_size([(color_path, rgb), (depth_path, depth_m), (mask_path, instance_mask)])
+    files["mask"] = mask_path
 
-    label_path = root / "labels" / f"{name}.json"
-    if not label_path.is_file():
-        label_path = root / "labels.json"
-    if not label_path.is_file():
+    # labels.json for every frame, labels/<name>.json merged over it (per-frame wins per id).
+    label_paths = [path for path in (root / "labels.json", root / "labels" / f"{name}.json") if path.is_file()]
+    if not label_paths:
         raise FrameError(f"{root / 'labels' / (name + '.json')}: missing labels (need it or {root / 'labels.json'})")
-    labels = _read_labels_file(label_path, categories)
+    labels: dict[int, str] = {}
+    for path in label_paths:
+        labels.update(_read_labels_file(path, categories))
+    files["labels"] = label_paths[-1]
+    label_names = " or ".join(path.relative_to(root).as_posix() for path in label_paths)
 
     warnings = []
     instances = []
     for instance_id in (int(v) for v in np.unique(instance_mask) if v != 0):
         if instance_id not in labels:
-            warnings.append(f"{mask_path}: instance id {instance_id} has no label in {label_path.name}; skipped")
+            warnings.append(f"{mask_path.relative_to(root).as_posix()}: instance id {instance_id} has no label "
+                            f"in {label_names}; skipped")
             continue
         bbox = _mask_bbox(instance_mask == instance_id)
         instances.append(Instance(instance_id, labels[instance_id], bbox, 1.0))
     return Frame(path=name, rgb=rgb, depth_m=depth_m, instance_mask=instance_mask, instances=instances,
-                 intrinsics=intrinsics, gt=None, warnings=warnings)
+                 intrinsics=intrinsics, gt=None, warnings=warnings, depth_scale=depth_scale, files=files)
+
+
+# ------------------------------------------------------------------------------------- detections
+def _instances_from_detections(
+    path: Path, image_hw: tuple[int, int], categories: Sequence[str], category_names: Mapping[int, str] | None
+) -> tuple[list[Instance], dict[int, np.ndarray], np.ndarray]:
+    """Instances (ids 1.. in file order), their masks and the combined id map of a detections file.
+
+    Category names are matched to ``categories`` ignoring case (an unknown one is kept as written: the
+    caller reports that object). An empty mask keeps the box (0, 0, 0, 0) and is reported by the caller.
+    """
+    if not path.is_file():
+        raise FrameError(f"{path}: missing detections file")
+    try:
+        detections = read_detections(path, image_hw, category_names)
+    except DetectionError as exc:
+        raise FrameError(str(exc)) from None
+    known = {c.lower(): c for c in categories}
+    instances, masks = [], {}
+    combined = np.zeros(image_hw, dtype=np.int32)
+    for number, detection in enumerate(detections, start=1):
+        masks[number] = detection.mask
+        combined[detection.mask] = number
+        bbox = _mask_bbox(detection.mask) if detection.mask.any() else (0, 0, 0, 0)
+        instances.append(Instance(number, known.get(detection.category.lower(), detection.category), bbox,
+                                  detection.score))
+    return instances, masks, combined

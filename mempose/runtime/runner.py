@@ -1,0 +1,332 @@
+"""mempose-run's frame loop: the frames of ``--images`` (:class:`FrameSource`) posed one by one with a
+:class:`~mempose.runtime.predictor.Predictor` (:class:`Runner`), every output written as each frame ends.
+
+A frame's objects go to ``Predictor.predict`` with ``seed=(run seed, crc32(frame name))``, so a frame's
+poses do not depend on the frames before it and equal what ``Predictor.predict`` gives for that frame
+with that seed. The crop box of an object is its label's box in the NOCS layout (as the NOCS tools
+crop) and the mask's tight box otherwise.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ContextManager, Protocol
+
+import numpy as np
+
+from mempose.atomic import atomic_write_bytes
+from mempose.conventions import NOCS_CLASS_IDS, Intrinsics, nocs_class_id
+from mempose.data.detections import MAX_DETECTION_FILE_BYTES, DetectionError, read_category_names
+from mempose.data.frames import (
+    MAX_IMAGE_PIXELS,
+    Frame,
+    FrameError,
+    check_simple_layout,
+    find_nocs_frames,
+    find_segmentation_results,
+    find_simple_frames,
+    read_nocs_frame,
+    read_simple_frame,
+)
+from mempose.runtime.outputs import (
+    POSES_FILE,
+    LineTally,
+    MemoryCheckpoint,
+    UsageError,
+    results_path,
+    strict_json,
+    vis_path,
+)
+from mempose.runtime.predictor import STAGES, InstanceMask, Predictor
+
+DETECTIONS_SUFFIX = ".json"  # DIR/<frame name>.json (mempose.data.detections)
+
+
+# ------------------------------------------------------------------------------------------ frames
+@dataclass
+class FrameSource:
+    """The frames of one ``--images`` folder and what applies to all of them."""
+
+    root: Path
+    layout: str
+    names: list[str]
+    segmentation: dict[str, Path] = field(default_factory=dict)
+    intrinsics: Intrinsics | None = None
+    max_pixels: int = MAX_IMAGE_PIXELS
+    depth_scale: float | None = None  # None: camera.json's, else 0.001
+    detections: Path | None = None  # folder of <frame>.json COCO-results files
+    category_names: dict[int, str] | None = None  # the detections' categories.json
+
+    def detections_file(self, name: str) -> Path | None:
+        return None if self.detections is None else self.detections / f"{name}{DETECTIONS_SUFFIX}"
+
+    def read(self, name: str) -> Frame:
+        common = dict(intrinsics=self.intrinsics, max_pixels=self.max_pixels, depth_scale=self.depth_scale,
+                      detections=self.detections_file(name), category_names=self.category_names)
+        if self.layout == "simple":
+            return read_simple_frame(self.root, name, **common)
+        return read_nocs_frame(self.root, name, segmentation=self.segmentation.get(name), **common)
+
+    def relative(self, path: Path) -> str:
+        """A file's path relative to ``--images`` (absolute when it lies elsewhere, e.g. --detections)."""
+        try:
+            return Path(path).resolve().relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return str(Path(path).resolve())
+
+
+def open_source(images: str, layout: str, segmentation: str | None, intrinsics: Intrinsics | None,
+                max_pixels: int = MAX_IMAGE_PIXELS, *, depth_scale: float | None = None,
+                detections: str | None = None) -> FrameSource:
+    """The frames of ``images`` with every file that applies to all of them checked (UsageError)."""
+    root = Path(images)
+    if not root.is_dir():
+        raise UsageError(f"{root}: image folder not found")
+    if layout == "auto":
+        layout = "simple" if (root / "color").is_dir() and (root / "depth").is_dir() else "nocs"
+    if segmentation and detections:
+        raise UsageError("--segmentation and --detections are mutually exclusive: give one source of masks")
+    try:
+        seg_results = None
+        if segmentation:
+            if layout != "nocs":
+                raise UsageError("--segmentation applies to the NOCS layout")
+            if not Path(segmentation).is_dir():
+                raise UsageError(f"{segmentation}: segmentation folder not found")
+            seg_results = find_segmentation_results(segmentation)
+            if not seg_results:
+                raise UsageError(f"{segmentation}: no results_*.pkl segmentation files found")
+        if layout == "simple":
+            names = find_simple_frames(root)
+        else:
+            names = find_nocs_frames(root, segmentation=seg_results)
+        if not names:
+            raise UsageError(f"{root}: no frames found in the {layout} layout (see docs/data_formats.md)")
+        if layout == "simple":
+            if intrinsics is None and not (root / "camera.json").is_file():
+                raise UsageError(f"{root / 'camera.json'}: missing; the simple layout needs the colour camera's "
+                                 f"intrinsics: write camera.json (fx, fy, cx, cy, depth_scale) or pass "
+                                 f"--intrinsics fx,fy,cx,cy or --camera FILE")
+            check_simple_layout(root, intrinsics)  # camera.json and labels.json apply to every frame
+        seg: dict[str, Path] = {}
+        if seg_results is not None:
+            # Each frame's results pickle (matched on trailing path components).
+            seg = {name: Path(path) for name in names if (path := seg_results.get(name)) is not None}
+    except FrameError as exc:  # e.g. --layout simple on a NOCS folder, a segmentation pickle that is no dict
+        raise UsageError(str(exc)) from None
+    detections_dir, category_names = (check_detections(Path(detections), names) if detections else (None, None))
+    return FrameSource(root, layout, names, seg, intrinsics, max_pixels, depth_scale, detections_dir, category_names)
+
+
+def check_detections(folder: Path, names: list[str]) -> tuple[Path, dict[int, str] | None]:
+    """``--detections DIR``: what can be checked without reading the frames' files (UsageError).
+
+    The folder, its ``categories.json``, that some frame has a file and that no frame's file is a folder
+    or larger than a detections file may be (a frame without a file is that frame's error).
+    """
+    if not folder.is_dir():
+        raise UsageError(f"--detections {folder}: folder not found")
+    try:
+        category_names = read_category_names(folder)
+    except DetectionError as exc:
+        raise UsageError(str(exc)) from None
+    found = 0
+    for name in names:
+        path = folder / f"{name}{DETECTIONS_SUFFIX}"
+        if not (path.exists() or path.is_symlink()):
+            continue
+        if not path.is_file():
+            raise UsageError(f"{path}: is not a file; --detections expects one JSON file per frame")
+        size = path.stat().st_size
+        if size > MAX_DETECTION_FILE_BYTES:
+            raise UsageError(f"{path}: {size} bytes, above the {MAX_DETECTION_FILE_BYTES} a detections file may have")
+        found += 1
+    if not found:
+        raise UsageError(f"--detections {folder}: no file for any of the {len(names)} frames (expected "
+                         f"{folder / (names[0] + DETECTIONS_SUFFIX)}, one <frame>.json per frame)")
+    return folder, category_names
+
+
+def results_record(frame: Frame, objects: list[dict]) -> dict[str, Any]:
+    """The NOCS evaluation dict of one frame: predictions of the objects that succeeded, with NOCS class ids
+    by name (:func:`~mempose.conventions.nocs_class_id`); a category outside NOCS cannot be scored there
+    and is left out."""
+    ok = [o for o in objects if o["status"] == "ok" and o["category"] in NOCS_CLASS_IDS]
+    record: dict[str, Any] = {"image_path": frame.path}
+    gt = frame.gt
+    if gt is not None:
+        rotations = np.asarray(gt["rotations"], dtype=np.float64)
+        scales = np.asarray(gt["scales"], dtype=np.float64).reshape(-1)
+        rts = np.tile(np.eye(4), (len(scales), 1, 1))
+        rts[:, :3, :3] = rotations * scales[:, None, None]
+        rts[:, :3, 3] = np.asarray(gt["translations"], dtype=np.float64)
+        record.update(
+            gt_class_ids=np.asarray(gt["class_ids"], dtype=np.int32),
+            gt_bboxes=np.asarray(gt["bboxes"], dtype=np.int32).reshape(-1, 4),
+            gt_RTs=rts,
+            gt_scales=np.asarray(gt["sizes"], dtype=np.float64).reshape(-1, 3),
+            gt_handle_visibility=np.asarray(gt.get("handle_visibility", np.ones(len(scales))), dtype=np.int32),
+        )
+    sizes = np.array([o["size"] for o in ok], dtype=np.float64).reshape(-1, 3)
+    record.update(
+        pred_class_ids=np.array([nocs_class_id(o["category"]) for o in ok], dtype=np.int32),
+        pred_bboxes=np.array([o["bbox"] for o in ok], dtype=np.int32).reshape(-1, 4),
+        pred_scores=np.array([o["score"] for o in ok], dtype=np.float32),
+        pred_RTs=np.array([o["sRT"] for o in ok], dtype=np.float32).reshape(-1, 4, 4),
+        pred_scales=(sizes / np.linalg.norm(sizes, axis=1, keepdims=True).clip(1e-12)).astype(np.float32),
+    )
+    return record
+
+
+# ------------------------------------------------------------------------------------------ runner
+class SignalGuard(Protocol):
+    def held(self) -> ContextManager[None]: ...
+
+
+class Runner:
+    """Processes frames one by one and writes every output as soon as a frame is done.
+
+    ``append``: continue an existing ``poses.jsonl`` (``--resume``). ``checkpoint``: the updating
+    memory's checkpoint, committed after each line. ``signals``: SIGINT / SIGTERM wait while a line and
+    its checkpoint are written.
+
+    Timing per frame (``timing_ms``, the stages of :data:`~mempose.runtime.predictor.STAGES`):
+    ``preprocess`` includes reading the frame's files, ``postprocess`` writing its outputs.
+    """
+
+    def __init__(self, predictor: Predictor, source: FrameSource, out_dir: Path, vis: bool, seed: int = 0,
+                 append: bool = False, checkpoint: MemoryCheckpoint | None = None,
+                 signals: SignalGuard | None = None) -> None:
+        self.predictor = predictor
+        self.source = source
+        self.out_dir = out_dir
+        self.vis = vis
+        self.seed = seed
+        self.checkpoint = checkpoint
+        self.signals = signals
+        self.poses_file = open(out_dir / POSES_FILE, "a" if append else "w")
+        self.timings: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.frame_seconds: list[float] = []
+        self.timed_statuses: list[str] = []  # status of each frame in frame_seconds
+        self.counts = {"frames": 0, "frames_failed": 0, "objects": 0, "objects_failed": 0, "warnings": 0}
+
+    def close(self) -> None:
+        self.poses_file.close()
+
+    def write_line(self, record: dict[str, Any]) -> None:
+        # One write of a complete line, then flush + fsync: an interrupt never leaves half a line.
+        self.poses_file.write(strict_json(record) + "\n")
+        self.poses_file.flush()
+        os.fsync(self.poses_file.fileno())
+
+    def count(self, line: LineTally) -> None:
+        """Add a frame's line to the counts and per-stage timings of the summary."""
+        self.counts["frames"] += 1
+        self.counts["frames_failed"] += line.status != "ok"
+        self.counts["objects"] += line.objects
+        self.counts["objects_failed"] += line.objects_failed
+        self.counts["warnings"] += line.warnings
+        if line.status == "ok":
+            for stage in STAGES:
+                self.timings[stage].append(line.timing_ms.get(stage, 0.0))
+
+    def frame_seed(self, name: str) -> tuple[int, int]:
+        """The sampling seed of a frame: (run seed, crc32 of its name), the Predictor's documented rule."""
+        return self.seed, zlib.crc32(name.encode())
+
+    def process(self, index: int, name: str) -> dict[str, Any]:
+        start = time.perf_counter()
+        timing = {s: 0.0 for s in STAGES}
+        record: dict[str, Any] = {"frame": name, "status": "ok", "error": None, "files": {}, "intrinsics": None,
+                                  "depth_scale": None, "warnings": [], "timing_ms": timing, "objects": []}
+        try:
+            frame = self.source.read(name)
+            record.update(files={role: self.source.relative(path) for role, path in frame.files.items()},
+                          intrinsics=frame.intrinsics.to_dict(), depth_scale=frame.depth_scale,
+                          warnings=list(frame.warnings))
+            read_ms = (time.perf_counter() - start) * 1e3
+            objects, wanted, items = [], [], []
+            for inst in frame.instances:
+                score = float(inst.score)
+                empty = inst.bbox[2] <= inst.bbox[0] or inst.bbox[3] <= inst.bbox[1]
+                obj = {"instance_id": int(inst.instance_id), "category": inst.category,
+                       "score": score if np.isfinite(score) else None,
+                       "bbox": None if empty else [int(v) for v in inst.bbox], "status": "ok", "error": None}
+                objects.append(obj)
+                if not np.isfinite(score):
+                    obj.update(status="error", error=f"non-finite score {score} in the segmentation results")
+                    continue
+                wanted.append(obj)
+                items.append(InstanceMask(frame.mask_of(inst), inst.category, score, int(inst.instance_id),
+                                          None if empty else inst.bbox))
+            poses = self.predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, items,
+                                           seed=self.frame_seed(name))
+            if poses:
+                timing.update(poses[0].timing_ms)
+            timing["preprocess"] += read_ms
+            post = time.perf_counter()
+            for obj, pose in zip(wanted, poses):
+                if not pose.ok:
+                    obj.update(status="error", error=pose.error)
+                elif not (np.isfinite(pose.T).all() and np.isfinite(pose.sRT).all()):
+                    obj.update(status="error", error="non-finite pose (T or sRT not finite)")
+                else:
+                    obj.update(R=pose.R.tolist(), t=pose.t.tolist(), size=pose.size.tolist(), T=pose.T.tolist(),
+                               sRT=pose.sRT.tolist())
+            record["objects"] = objects
+            failed = [o for o in objects if o["status"] != "ok"]
+            if failed and len(failed) == len(objects):  # a frame of no objects is ok with zero objects
+                record.update(status="error", error=f"no object could be processed: {failed[0]['error']}")
+            atomic_write_bytes(results_path(self.out_dir, index), pickle.dumps(results_record(frame, objects)))
+            if self.vis:
+                self.draw(frame, objects, name)
+            timing["postprocess"] += (time.perf_counter() - post) * 1e3
+        except (FrameError, OSError, ValueError) as exc:
+            record.update(status="error", error=str(exc))
+        except Exception as exc:  # e.g. an onnxruntime failure: record it and go on with the next frame
+            record.update(status="error", error=f"{name}: {type(exc).__name__}: {exc}")
+        record["timing_ms"] = {k: round(v, 3) for k, v in timing.items()}
+        self.frame_seconds.append(time.perf_counter() - start)
+        self.timed_statuses.append(record["status"])
+        self.count(LineTally.of(record))
+        with self.signals.held() if self.signals is not None else contextlib.nullcontext():
+            self.write_line(record)
+            if self.checkpoint is not None:
+                self.checkpoint.commit(index + 1)
+        return record
+
+    def draw(self, frame: Frame, objects: list[dict], name: str) -> None:
+        import cv2
+
+        from mempose.runtime.visualize import CATEGORY_COLOURS, draw_pose
+
+        image = np.ascontiguousarray(frame.rgb[:, :, ::-1])
+        intr = frame.intrinsics
+        categories = self.predictor.categories
+        for obj in objects:
+            if obj["status"] != "ok":
+                continue
+            colour = CATEGORY_COLOURS[categories.index(obj["category"]) % len(CATEGORY_COLOURS)]
+            draw_pose(image, np.array(obj["R"]), np.array(obj["t"]), np.array(obj["size"]),
+                      (intr.fx, intr.fy, intr.cx, intr.cy), colour, obj["category"])
+        ok, encoded = cv2.imencode(".png", image)
+        if ok:
+            atomic_write_bytes(vis_path(self.out_dir, name), encoded.tobytes())
+
+    def summary(self, seconds: float) -> dict[str, Any]:
+        # FPS of the frames this process ran (a resumed run's earlier frames have no wall time here).
+        timed_ok = sum(r == "ok" for r in self.timed_statuses)
+        frame_seconds = sum(self.frame_seconds)
+        return {
+            **self.counts,
+            "seconds": round(seconds, 3),
+            "fps": round(timed_ok / frame_seconds, 3) if timed_ok and frame_seconds else 0.0,
+            "median_ms": {s: round(float(np.median(v)), 3) if v else None for s, v in self.timings.items()},
+            "fps_definition": "successful frames / summed per-frame wall time (read, preprocess, all graphs, "
+                              "memory, postprocess, writing outputs), after session creation",
+        }
