@@ -120,7 +120,7 @@ def test_the_blocker_really_blocks():
 
 
 # ------------------------------------------------------------------------------------------------
-# (b) no torch-free module imports training, export or the model, anywhere in its source
+# (b) no torch-free module imports training, export, the model or the training Dataset, anywhere
 # ------------------------------------------------------------------------------------------------
 
 def imported_modules(module: str, source: str) -> list[tuple[int, str]]:
@@ -152,9 +152,9 @@ def test_import_scan_sees_nested_and_relative_imports():
 
 
 @pytest.mark.parametrize("module", TORCH_FREE)
-def test_torch_free_module_never_imports_model_train_or_export(module):
+def test_torch_free_module_never_imports_model_train_export_or_the_dataset(module):
     offending = [f"line {line}: {name}" for line, name in imported_modules(module, ALL_MODULES[module].read_text())
-                 if _is_within(name, TORCH_PACKAGES)]
+                 if _needs_torch(name)]
     assert offending == [], f"{ALL_MODULES[module]} imports {offending}"
 
 
