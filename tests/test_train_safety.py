@@ -107,7 +107,7 @@ def test_resume_with_no_checkpoint_yet_starts_fresh(synth_root, tmp_path):
     (["--save-every", "0"], "--save-every must be a positive integer"),
     (["--log-every", "-1"], "--log-every must be a positive integer"),
     (["--cycles", "0"], "--cycles must be a positive integer"),
-    (["--threads", "0"], "--threads must be at least 1"),
+    (["--threads", "0"], "argument --threads: a thread count must be a whole number of at least 1"),
     (["--max-lr", "nan"], "--max-lr must be a positive number"),
     (["--data", "missing_folder"], "missing_folder: --data folder not found"),
 ])

@@ -24,6 +24,7 @@ which every rank applies with the same noise, so the banks stay identical on eve
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -39,8 +40,10 @@ import torch.distributed as dist
 from torch import Tensor
 
 from mempose.atomic import atomic_write_bytes
+from mempose.cli_common import (OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, run_cli,
+                                threads_arg)
 from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
-from mempose.model.config import MemPoseConfig, get_preset
+from mempose.model.config import PRESETS, MemPoseConfig, get_preset
 from mempose.model.losses import MemPoseLoss
 from mempose.model.network import MemPose, random_point_augmentation
 from mempose.runtime.fps import fps_index_chain
@@ -390,36 +393,51 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
             "model": model}
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
+PROG = "mempose-train"
 
-    parser = argparse.ArgumentParser(prog="mempose-train", description="Train MemPose on NOCS-layout data.")
-    parser.add_argument("--preset", default="tiny", help="network preset (ignored with --init)")
+
+def build_parser() -> argparse.ArgumentParser:
+    """mempose-train's flags; their defaults are :class:`TrainSettings`' (one place)."""
+    defaults = TrainSettings(data=[], out="")
+    parser = OneLineParser(prog=PROG, description="Train MemPose on NOCS-layout data (Adam, cyclic learning "
+                                                  "rate, exact resume, optional DDP under torchrun).")
+    parser.add_argument("--preset", default=defaults.preset, choices=sorted(PRESETS),
+                        help="network preset (ignored with --init)")
     parser.add_argument("--init", default=None, help="start from this checkpoint (mempose-init output)")
     parser.add_argument("--data", action="append", required=True, help="NOCS-layout root (repeatable)")
-    parser.add_argument("--iters", type=int, required=True)
-    parser.add_argument("--batch", type=int, default=16, help="global batch size")
+    parser.add_argument("--iters", type=int, required=True, help="train up to this iteration")
+    parser.add_argument("--batch", type=int, default=defaults.batch, help="global batch size (split over ranks)")
     parser.add_argument("--out", required=True, help="checkpoint to write (atomically, periodically)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run saved in --out (same network, batch, seed, learning rates and "
                              "cycles; --iters may grow); when --out does not exist yet, start from the beginning")
     parser.add_argument("--overwrite", action="store_true",
                         help="train from the start over an existing --out (only a MemPose checkpoint) and --log")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--save-every", type=int, default=200)
-    parser.add_argument("--log-every", type=int, default=10)
-    parser.add_argument("--base-lr", type=float, default=2e-5)
-    parser.add_argument("--max-lr", type=float, default=5e-4)
-    parser.add_argument("--cycles", type=int, default=3)
-    parser.add_argument("--memory-length", type=int, default=None, help="override L (0 = no memory)")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (at least 1)")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of batch order and augmentation")
+    parser.add_argument("--save-every", type=int, default=defaults.save_every,
+                        help="write the checkpoint every this many iterations (and at the end)")
+    parser.add_argument("--log-every", type=int, default=defaults.log_every,
+                        help="average the losses into one history record every this many iterations")
+    parser.add_argument("--base-lr", type=float, default=defaults.base_lr, help="lowest cyclic learning rate")
+    parser.add_argument("--max-lr", type=float, default=defaults.max_lr, help="highest cyclic learning rate")
+    parser.add_argument("--cycles", type=int, default=defaults.cycles,
+                        help="triangular2 learning-rate cycles over the run")
+    parser.add_argument("--memory-length", type=int, default=None,
+                        help="override the preset's memory length L (0 = the no-memory baseline)")
+    parser.add_argument("--device", default=defaults.device,
+                        help="torch device: auto (CUDA when available, else CPU), cpu, cuda or cuda:N")
+    parser.add_argument("--threads", type=threads_arg, default=None,
+                        help="torch intra-op threads (when not given: torch's own choice)")
     parser.add_argument("--log", default=None,
                         help="also write the loss history as JSON lines here (an existing one needs --resume "
                              "or --overwrite)")
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
+    add_output_flags(parser)
+    add_version(parser)
+    return parser
 
+
+def _main(argv: list[str] | None) -> int:
+    args = build_parser().parse_args(argv)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
@@ -428,15 +446,14 @@ def main(argv: list[str] | None = None) -> int:
         base_lr=args.base_lr, max_lr=args.max_lr, cycles=args.cycles, seed=args.seed,
         save_every=args.save_every, log_every=args.log_every, resume=args.resume, overwrite=args.overwrite,
         memory_length=args.memory_length, device=args.device, threads=args.threads,
-        progress=not args.no_progress, extra_meta={"command": " ".join(sys.argv)},
+        progress=progress_enabled(args), extra_meta={"command": " ".join(sys.argv)},
     )
     try:
         if args.log:
             check_log_path(args.log, settings)
         summary = train(settings)
     except (ValueError, FileNotFoundError) as exc:  # TrainUsageError and CheckpointError among them
-        print(f"mempose-train: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
@@ -447,6 +464,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trained to iteration {summary['iterations']} in {summary['seconds']:.0f} s; last losses "
               + ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("iter",)))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":
