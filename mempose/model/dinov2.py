@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mempose.model.checkpoint import load_error_reason
+
 __all__ = [
     "DINOV2_VITS14_NUM_PARAMS",
     "DINOV2_VITS14_NUM_TENSORS",
@@ -475,11 +477,8 @@ def load_dinov2_vits14(path: str | os.PathLike | None = None) -> DinoVisionTrans
             raise DinoV2LoadError(f"{path_str}: no such file (expected dinov2_vits14_pretrain.pth)")
         try:
             state_dict = torch.load(path_str, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises several types for corrupt or foreign files
-            reason = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
-            raise DinoV2LoadError(
-                f"{path_str}: not a readable torch checkpoint ({type(err).__name__}: {reason})"
-            ) from err
+        except Exception as err:  # torch raises several types for corrupt, foreign or hostile files
+            raise DinoV2LoadError(f"{path_str}: {load_error_reason(err)}") from err
         if not isinstance(state_dict, Mapping):
             raise DinoV2LoadError(
                 f"{path_str}: expected a dict of tensors, the file holds a {type(state_dict).__name__}"

@@ -51,6 +51,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from mempose.model.checkpoint import load_error_reason
+
 __all__ = [
     "BasicBlock",
     "ResNet18",
@@ -487,8 +489,8 @@ def load_resnet18_imagenet(module_or_trunk: nn.Module, path: str | os.PathLike) 
         raise ResNetLoadError(f"{path_str}: ResNet-18 weight file not found")
     try:
         payload = torch.load(path_str, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zips, foreign pickles and plain garbage raise different types
-        raise ResNetLoadError(f"{path_str}: not a readable torch file ({type(exc).__name__}: {exc})") from exc
+    except Exception as exc:  # truncated zips, foreign or hostile pickles and plain garbage raise different types
+        raise ResNetLoadError(f"{path_str}: {load_error_reason(exc)}") from exc
     source = _unwrap_state_dict(payload, path_str)
 
     # The classifier is never loaded: a trunk that has one keeps its current fc values.
