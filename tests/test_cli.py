@@ -265,3 +265,12 @@ def test_hostile_backbone_file_is_refused_unrun_with_one_line(preset, flag, tmp_
     assert "mkdir" in lines[0] and "weights_only" not in lines[0]
     assert not marker.exists()
     assert_unchanged(before, tmp_path)  # no checkpoint written, nothing else touched
+
+
+def test_export_quiet_prints_only_its_result_line(tiny_checkpoint, tmp_path):
+    done = run("mempose-export", str(tiny_checkpoint), "-o", "model", "--no-verify", "--quiet", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == ""
+    assert re.fullmatch(rf"wrote {re.escape(str(tmp_path / 'model'))}: not verified \(--no-verify\), "
+                        rf"\d+\.\d s\n", done.stdout), done.stdout
+    assert (tmp_path / "model" / "manifest.json").is_file()
