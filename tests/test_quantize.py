@@ -13,7 +13,7 @@ import pytest
 
 from mempose.data.synth import main as synth_main
 from mempose.export.cli import main as export_main
-from mempose.export.quantize import quantize_model_dir, rendered_test_batches, rotation_angle_deg
+from mempose.export.quantize import quantize_model_dir, rendered_test_batches, rotation_angle_deg_chord
 from mempose.runtime.manifest import MANIFEST_NAME, ManifestError, load_manifest, sha256_of, write_manifest
 from mempose.runtime.run import main as run_main
 from mempose.runtime.session import PoseSession
@@ -62,8 +62,8 @@ def test_rotation_angle_is_precise_for_small_and_large_angles():
     for degrees in (0.001, 0.02, 1.0, 90.0, 179.0):
         t = np.radians(degrees)
         turn = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
-        assert rotation_angle_deg(base, base @ turn) == pytest.approx(degrees, rel=1e-6)
-    assert rotation_angle_deg(base, base) == 0.0
+        assert rotation_angle_deg_chord(base, base @ turn) == pytest.approx(degrees, rel=1e-6)
+    assert rotation_angle_deg_chord(base, base) == 0.0
 
 
 def test_int8_files_are_hashed_and_the_check_is_logged(int8_dir):

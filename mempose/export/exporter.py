@@ -43,7 +43,7 @@ import onnx
 import torch
 
 import mempose
-from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS
+from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS, MEMORY_MODES
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
 from mempose.atomic import fsync_directory
 from mempose.export.quantize import (DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir,
@@ -299,7 +299,7 @@ def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2
     Runs ``frames`` batches of random valid inputs through both pipelines with the same memory noise.
     """
     diffs: dict[str, float] = {}
-    for mode in ("frozen", "update"):
+    for mode in MEMORY_MODES:
         torch_model = copy.deepcopy(model).eval()
         torch_model.set_inference_memory(mode)
         session = PoseSession(out_dir, memory_mode=mode, **EXPORT_CHECK)

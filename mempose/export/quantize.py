@@ -206,11 +206,12 @@ def rendered_test_batches(count: int, num_points: int, image_size: int, categori
     objects with too few depth pixels are skipped). Deterministic for a seed.
     """
     from mempose.data import synth
-    from mempose.data.preprocess import InstanceError, Intrinsics, instance_inputs, prepare_depth
+    from mempose.conventions import REAL275_INTRINSICS
+    from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
     from mempose.data.shapes import CATEGORIES
 
-    camera = synth.Intrinsics.named("real")
-    intrinsics = Intrinsics(camera.fx, camera.fy, camera.cx, camera.cy)
+    intrinsics = REAL275_INTRINSICS
+    camera = synth.RenderCamera(intrinsics)
     done = 0
     scene_index = 0
     while done < count:
@@ -248,7 +249,7 @@ def rendered_test_batches(count: int, num_points: int, image_size: int, categori
                 return
 
 
-def rotation_angle_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:
+def rotation_angle_deg_chord(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:
     """Geodesic angle (degrees) between rotations (..., 3, 3).
 
     ``||A - B||_F = 2 sqrt(2) sin(theta / 2)``; unlike ``arccos((trace(A^T B) - 1) / 2)`` this keeps
@@ -285,7 +286,7 @@ def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST
     for batch in batches:
         args = (batch["rgb"], batch["points"], batch["choose_idx"], batch["category"])
         ref, got = reference.predict(*args), candidate.predict(*args)
-        rotation.append(rotation_angle_deg(ref.rotation, got.rotation))
+        rotation.append(rotation_angle_deg_chord(ref.rotation, got.rotation))
         translation.append(np.linalg.norm(ref.translation.astype(np.float64) - got.translation, axis=1) * 100)
         size.append(np.linalg.norm(ref.size.astype(np.float64) - got.size, axis=1) * 100)
         category.extend(reference.categories[c] for c in batch["category"])

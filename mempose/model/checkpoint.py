@@ -53,10 +53,16 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
 def load_error_reason(exc: Exception) -> str:
     """One line saying why torch could not load a file (its weights-only advice left out)."""
     text = str(exc).strip()
-    if isinstance(exc, pickle.UnpicklingError) and text.startswith(WEIGHTS_ONLY_REFUSAL):
-        found = REFUSED_GLOBAL.search(text)
-        asked = f"it asks for {found.group(1)}" if found else "it holds more than tensors and plain data"
-        return f"refused, not loaded: {asked}, which could run code (only weights-only checkpoints are read)"
+    found = REFUSED_GLOBAL.search(text)
+    # torch says "Weights only load failed" also for a file that is no pickle at all ("Unsupported
+    # operand"): only a named global is a refusal of code.
+    if isinstance(exc, pickle.UnpicklingError) and text.startswith(WEIGHTS_ONLY_REFUSAL) and found:
+        return (f"refused, not loaded: it asks for {found.group(1)}, which could run code (only weights-only "
+                f"checkpoints are read)")
+    if text.startswith(WEIGHTS_ONLY_REFUSAL):
+        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()
+                       and "weights_only" not in line), "")
+        return f"not a readable torch checkpoint ({detail or 'torch could not unpickle it'})"
     first_line = text.splitlines()[0] if text else ""
     return f"not a readable torch checkpoint ({type(exc).__name__}: {first_line})"
 

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from mempose.conventions import MEMORY_MODES
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import (BATCH_AXIS, GRAPH_NAMES, ORT_TENSOR_TYPES, Manifest, ManifestError,
@@ -131,8 +132,8 @@ class PoseSession:
     ) -> None:
         _check_count("threads", threads)
         _check_count("max_batch", max_batch)
-        if memory_mode not in ("frozen", "update"):
-            raise ValueError(f"memory_mode must be 'frozen' or 'update', got {memory_mode!r}")
+        if memory_mode not in MEMORY_MODES:
+            raise ValueError(f"memory_mode must be one of {MEMORY_MODES}, got {memory_mode!r}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if precision not in PRECISIONS:
