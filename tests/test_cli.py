@@ -274,3 +274,54 @@ def test_export_quiet_prints_only_its_result_line(tiny_checkpoint, tmp_path):
     assert re.fullmatch(rf"wrote {re.escape(str(tmp_path / 'model'))}: not verified \(--no-verify\), "
                         rf"\d+\.\d s\n", done.stdout), done.stdout
     assert (tmp_path / "model" / "manifest.json").is_file()
+
+
+# ------------------------------------------------------------------------------ the helper itself
+def test_helper_parser_help_states_defaults_and_hidden_choices_only():
+    from mempose.cli_common import OneLineParser
+
+    parser = OneLineParser(prog="mempose-x", description="d")
+    parser.add_argument("--count", type=int, default=3, help="how many")
+    parser.add_argument("--mode", choices=("a", "b"), default="a", metavar="MODE", help="which (one of two)")
+    parser.add_argument("--path", default=None, help="a file")
+    parser.add_argument("--flag", action="store_true", help="on or off")
+    text = parser.format_help()
+    assert "how many (default: 3)" in text
+    assert "which (one of two; choices: a, b; default: a)" in " ".join(text.split())
+    assert "a file\n" in text and "on or off\n" in text  # nothing added for None or an on/off flag
+
+
+def test_helper_usage_error_is_one_line_and_run_cli_returns_2(capsys):
+    from mempose.cli_common import UsageError, run_cli, usage_error
+
+    assert usage_error("mempose-x", "first\n  second\n") == 2
+    assert capsys.readouterr().err == "mempose-x: first; second\n"
+
+    def body() -> int:
+        raise UsageError("--flag: why")
+
+    assert run_cli("mempose-x", body) == 2
+    assert capsys.readouterr().err == "mempose-x: --flag: why\n"
+    assert run_cli("mempose-x", lambda: 0) == 0
+
+
+def test_helper_progress_enabled_needs_a_terminal_and_no_quiet(tmp_path):
+    import argparse
+
+    from mempose.cli_common import progress_enabled
+
+    controller, terminal = pty.openpty()
+    try:
+        with open(terminal, "w", closefd=False) as tty, open(tmp_path / "log", "w") as log_file:
+            plain = argparse.Namespace(quiet=False, no_progress=False)
+            assert progress_enabled(plain, tty) is True
+            assert progress_enabled(plain, log_file) is False
+            assert progress_enabled(argparse.Namespace(quiet=True, no_progress=False), tty) is False
+            assert progress_enabled(argparse.Namespace(quiet=False, no_progress=True), tty) is False
+            assert progress_enabled(argparse.Namespace(quiet=False), tty) is True  # a command without the flag
+        closed = open(tmp_path / "closed", "w")
+        closed.close()
+        assert progress_enabled(plain, closed) is False
+    finally:
+        os.close(controller)
+        os.close(terminal)
