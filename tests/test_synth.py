@@ -777,12 +777,8 @@ def test_intrinsics_presets_are_the_conventions_cameras(tmp_path):
     assert_unchanged(before, tmp_path)
 
 
-def test_deprecated_synth_intrinsics_name_gives_the_conventions_preset():
-    from mempose import conventions
-
-    with pytest.warns(DeprecationWarning, match="synth.Intrinsics is deprecated"):
-        old = synth.Intrinsics
-    assert old.named("real") is conventions.REAL275_INTRINSICS
+def test_synth_has_no_second_intrinsics_or_frame_type():
+    assert not hasattr(synth, "Intrinsics")  # one Intrinsics: mempose.conventions
     assert not hasattr(synth, "Frame")  # the rendered frame is synth.RenderedFrame (data.frames has Frame)
 
 

@@ -44,7 +44,6 @@ import pickle
 import re
 import sys
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
@@ -166,20 +165,6 @@ class RenderCamera:
 def as_render_camera(camera: "RenderCamera | conventions.Intrinsics") -> RenderCamera:
     """``camera`` itself, or bare intrinsics at the NOCS image size (640 x 480)."""
     return camera if isinstance(camera, RenderCamera) else RenderCamera(camera)
-
-
-def __getattr__(name: str):
-    # Deprecated name kept for callers of the removed ``synth.Intrinsics.named(preset)``
-    # (mempose.export.quantize): it now gives the preset's mempose.conventions.Intrinsics.
-    if name == "Intrinsics":
-        warnings.warn("mempose.data.synth.Intrinsics is deprecated: use mempose.conventions.Intrinsics, "
-                      "synth.preset_intrinsics or synth.RenderCamera.preset", DeprecationWarning, stacklevel=2)
-        return _DeprecatedIntrinsicsPresets
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-class _DeprecatedIntrinsicsPresets:
-    named = staticmethod(preset_intrinsics)
 
 
 @dataclass
