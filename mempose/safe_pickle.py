@@ -32,14 +32,12 @@ from __future__ import annotations
 
 import _compat_pickle
 import codecs
-import copyreg
 import io
 import math
 import os
 import pickle
 import pickletools
 import struct
-from pathlib import Path
 from typing import Any, BinaryIO, Callable, NamedTuple
 
 import numpy as np

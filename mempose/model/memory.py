@@ -40,7 +40,7 @@ How the paper's ambiguities are resolved
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Literal
 
 import torch
 from torch import Tensor, nn
