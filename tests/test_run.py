@@ -332,7 +332,7 @@ def test_every_line_records_its_files_camera_and_both_pose_forms(model_dir, nocs
             np.testing.assert_array_equal(rigid[3], [0, 0, 0, 1])
     summary = json.loads((out / "summary.json").read_text())
     assert "sampling" in summary["median_ms"] and "fps" not in summary["median_ms"]
-    options = {action.dest for action in build_parser()._actions if action.dest != "help"}
+    options = {action.dest for action in build_parser()._actions if action.dest not in ("help", "version")}
     assert set(summary["settings"]) == options  # every option's value
     assert summary["settings"]["max_depth"] == 2.5 and summary["max_depth"] == 2.5
     assert summary["warnings"] == 0
@@ -349,11 +349,27 @@ def test_help_shows_every_default_and_choice_without_markup(capsys):
     entries = {entry.split()[0].rstrip(","): " ".join(entry.split())
                for entry in re.split(r"\n  (?=-)", text.split("options:", 1)[1]) if entry.strip()}
     for action in build_parser()._actions:
-        if action.dest == "help":
+        if action.dest in ("help", "version"):
             continue
         entry = entries[action.option_strings[0]]
         assert action.help and len(entry.split()) > 2, action.dest
         if action.choices:
             assert all(str(choice) in entry for choice in action.choices), entry
         if action.default not in (None, False):
-            assert f"(default: {action.default})" in entry, entry
+            assert f"default: {action.default}" in entry, entry
+
+
+def test_results_pickle_class_ids_are_nocs_ids_by_name():
+    """pred_class_ids come from the category name (NOCS numbering), never from the model's own order."""
+    from mempose.data.frames import Frame
+    from mempose.data.preprocess import REAL275
+    from mempose.runtime.runner import results_record
+
+    pose = {"status": "ok", "bbox": [0, 0, 4, 4], "score": 0.5, "sRT": np.eye(4).tolist(), "size": [0.1, 0.2, 0.3]}
+    objects = [{**pose, "category": "mug"}, {**pose, "category": "bottle"}, {**pose, "category": "teapot"},
+               {**pose, "category": "can", "status": "error"}]
+    frame = Frame("scene_1/0000", np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32),
+                  np.zeros((4, 4), np.int32), [], REAL275)
+    record = results_record(frame, objects)
+    assert record["pred_class_ids"].tolist() == [6, 1]  # a category outside NOCS cannot be scored there
+    assert len(record["pred_RTs"]) == len(record["pred_scores"]) == len(record["pred_bboxes"]) == 2

@@ -36,8 +36,8 @@ from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from mempose.conventions import (CAMERA25_INTRINSICS, DEFAULT_DEPTH_SCALE, NOCS_CATEGORIES, REAL275_INTRINSICS,
-                                  Intrinsics)
+from mempose.conventions import (CAMERA25_INTRINSICS, DEFAULT_DEPTH_SCALE, NOCS_CATEGORIES, NOCS_CLASS_IDS,
+                                  REAL275_INTRINSICS, Intrinsics, nocs_category)
 from mempose.data.detections import DetectionError, read_detections
 from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
@@ -327,11 +327,13 @@ def _read_small_text(path: Path, what: str) -> str:
     return path.read_text()
 
 
-def _category_name(class_id: int, categories: Sequence[str], path: Path) -> str:
-    if not 1 <= class_id <= len(categories):
-        known = ", ".join(f"{i + 1} {name}" for i, name in enumerate(categories))
-        raise FrameError(f"{path}: unknown category id {class_id} (known NOCS class ids: {known})")
-    return categories[class_id - 1]
+def _category_name(class_id: int, path: Path) -> str:
+    """The category of a NOCS class id (by the NOCS numbering, never a model's own order)."""
+    try:
+        return nocs_category(class_id)
+    except ValueError:
+        known = ", ".join(f"{i} {name}" for name, i in NOCS_CLASS_IDS.items())
+        raise FrameError(f"{path}: unknown category id {class_id} (known NOCS class ids: {known})") from None
 
 
 # ------------------------------------------------------------------------------------ NOCS layout
@@ -396,7 +398,7 @@ def find_nocs_frames(root: str | os.PathLike, segmentation: Mapping[str, Any] | 
     return sorted(stems)
 
 
-def _normalise_label(raw: Any, path: Path, categories: Sequence[str]) -> dict[str, Any]:
+def _normalise_label(raw: Any, path: Path) -> dict[str, Any]:
     if not isinstance(raw, Mapping):
         raise FrameError(f"{path}: label must be a dict, got {type(raw).__name__}")
     missing = [k for k in _LABEL_KEYS if k not in raw]
@@ -423,18 +425,18 @@ def _normalise_label(raw: Any, path: Path, categories: Sequence[str]) -> dict[st
     if len(set(lengths.values())) != 1:
         raise FrameError(f"{path}: label fields have different lengths {lengths}")
     for class_id in label["class_ids"]:
-        _category_name(int(class_id), categories, path)
+        _category_name(int(class_id), path)
     return label
 
 
-def _instances_from_label(label: dict[str, Any], categories: Sequence[str]) -> list[Instance]:
+def _instances_from_label(label: dict[str, Any]) -> list[Instance]:
     return [
-        Instance(int(iid), categories[int(cid) - 1], tuple(int(v) for v in box), 1.0)
+        Instance(int(iid), nocs_category(int(cid)), tuple(int(v) for v in box), 1.0)
         for iid, cid, box in zip(label["instance_ids"], label["class_ids"], label["bboxes"])
     ]
 
 
-def _instances_from_meta(path: Path, instance_mask: np.ndarray, categories: Sequence[str]) -> list[Instance]:
+def _instances_from_meta(path: Path, instance_mask: np.ndarray) -> list[Instance]:
     """``_meta.txt`` lines ``instance_id class_id ...``; class 0 (distractors) and ids absent from the mask skipped."""
     try:
         lines = _read_small_text(path, "meta file").splitlines()
@@ -452,7 +454,7 @@ def _instances_from_meta(path: Path, instance_mask: np.ndarray, categories: Sequ
             raise FrameError(f"{path}: line {number} is not 'instance_id class_id ...': {line!r}") from None
         if class_id == 0 or instance_id not in present or instance_id == 0:
             continue
-        category = _category_name(class_id, categories, path)
+        category = _category_name(class_id, path)
         instances.append(Instance(instance_id, category, _mask_bbox(instance_mask == instance_id), 1.0))
     return instances
 
@@ -580,7 +582,7 @@ def find_segmentation_results(
 
 
 def _instances_from_segmentation(
-    seg: Any, source: Path | str, stem: str, image_hw: tuple[int, int], categories: Sequence[str]
+    seg: Any, source: Path | str, stem: str, image_hw: tuple[int, int]
 ) -> tuple[list[Instance], dict[int, np.ndarray], np.ndarray]:
     if not isinstance(seg, Mapping):
         raise FrameError(f"{source}: segmentation results must be a dict")
@@ -609,7 +611,7 @@ def _instances_from_segmentation(
     combined = np.zeros(image_hw, dtype=np.int32)
     for k in range(count):
         instance_id = k + 1
-        category = _category_name(int(class_ids[k]), categories, Path(str(source)))
+        category = _category_name(int(class_ids[k]), Path(str(source)))
         mask = masks[:, :, k].astype(bool)
         per_instance[instance_id] = mask
         combined[mask] = instance_id
@@ -663,7 +665,8 @@ def read_nocs_frame(
         stem: frame stem relative to ``root``.
         segmentation: test-time segmentation of this frame, or None.
         intrinsics: the camera; None -> :func:`guess_nocs_intrinsics`.
-        categories: category names by 0-indexed id (NOCS class_id = index + 1).
+        categories: the category names detections may use (matched ignoring case). Class ids of labels,
+            meta files and segmentation results are NOCS class ids (:func:`~mempose.conventions.nocs_category`).
         max_pixels: images with more pixels are refused from their header, before decoding.
         depth_scale: metres per unit of a uint16 ``_depth.png``; None: ``root/camera.json``'s
             depth_scale when it has one, else 0.001 (NOCS: millimetres). The CAMERA 3-channel encoding
@@ -711,7 +714,7 @@ def read_nocs_frame(
     _check_same_size(parts)
     image_hw = rgb.shape[:2]
 
-    gt = _normalise_label(_load_pickle(label_path, "label"), label_path, categories) if label_path.is_file() else None
+    gt = _normalise_label(_load_pickle(label_path, "label"), label_path) if label_path.is_file() else None
     if label_path.is_file():
         files["label"] = label_path
     instance_masks = None
@@ -728,15 +731,15 @@ def read_nocs_frame(
             source = Path(segmentation)
             seg = _load_pickle(source, "segmentation results")
             files["segmentation"] = source
-        instances, instance_masks, combined = _instances_from_segmentation(seg, source, stem, image_hw, categories)
+        instances, instance_masks, combined = _instances_from_segmentation(seg, source, stem, image_hw)
         if instance_mask is None:
             instance_mask = combined
         if gt is None:
             gt = _gt_from_segmentation(seg)
     elif gt is not None:
-        instances = _instances_from_label(gt, categories)
+        instances = _instances_from_label(gt)
     elif meta_path.is_file():
-        instances = _instances_from_meta(meta_path, instance_mask, categories)
+        instances = _instances_from_meta(meta_path, instance_mask)
     else:
         raise FrameError(f"{root / stem}: no instances: need {label_path.name}, {meta_path.name} "
                          f"or segmentation results")

@@ -39,6 +39,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from mempose.atomic import atomic_write
+from mempose.cli_common import UsageError  # exit status 2, one line
 from mempose.data.frames import SMALL_FILE_MAX_BYTES
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.memory_bank.bank import bank_checksum, read_bank_archive
@@ -65,8 +66,6 @@ LOCK_INFO_BYTES = 4096
 LOCK_ATTEMPTS = 10  # x LOCK_RETRY_S: rides over another run's brief read-only probe of the lock
 LOCK_RETRY_S = 0.05
 
-class UsageError(ValueError):
-    """Bad command-line input (exit status 2)."""
 
 
 def read_small_json(path: Path) -> Any:

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from mempose.atomic import atomic_write_bytes
+from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, usage_error
 from mempose.conventions import DEFAULT_DEPTH_SCALE, DEFAULT_MAX_DEPTH
 from mempose.data.frames import MAX_IMAGE_PIXELS, FrameError, read_camera_file
 from mempose.data.preprocess import Intrinsics
@@ -44,7 +45,6 @@ from mempose.runtime.outputs import (
     SUMMARY_FILE,
     MemoryCheckpoint,
     OutLock,
-    UsageError,
     check_save_memory_target,
     clear_outputs,
     log_internal_error,
@@ -111,23 +111,6 @@ class StopSignals:
             if not outer and self.pending is not None:
                 signum, self.pending = self.pending, None
                 raise Interrupted(signum)
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse whose errors are a UsageError (one line on stderr, exit 2) instead of usage text."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
-
-
-class DefaultsHelpFormatter(argparse.HelpFormatter):
-    """Every flag's help ends with its default (flags that only switch something on have none to show)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        if "(default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
-            return text
-        return f"{text} (default: %(default)s)"
 
 
 # ------------------------------------------------------------------------------------ checking input
@@ -221,7 +204,7 @@ def run_settings(args: argparse.Namespace, source: FrameSource) -> dict[str, Any
 
 # -------------------------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog=PROG, formatter_class=DefaultsHelpFormatter,
+    parser = OneLineParser(prog=PROG,
                            description="Poses for every object of every RGB-D frame in a folder, on the CPU, "
                                        "with a model directory written by mempose-export.")
     parser.add_argument("--images", required=True,
@@ -281,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="refuse images of more pixels, from the file header before decoding (a frame error)")
     parser.add_argument("--allow-unverified", action="store_true",
                         help="run a model directory whose export was not verified against torch (or failed)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_output_flags(parser)
+    add_version(parser)
     return parser
 
 
@@ -298,8 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return run(argv, state, signals)
         except UsageError as exc:
-            print(f"{PROG}: {exc}", file=sys.stderr)
-            return 2
+            return usage_error(PROG, str(exc))
         except Interrupted as exc:  # outside the frame loop (which handles its own)
             print(f"{PROG}: interrupted ({signal.Signals(exc.signum).name})", file=sys.stderr)
             return exc.exit_code
@@ -390,7 +373,7 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
 
     # 4. The frames.
     progress = None
-    if not args.no_progress:
+    if progress_enabled(args):  # a bar only on a terminal
         from tqdm import tqdm
 
         progress = tqdm(total=len(source.names), initial=first, desc="frames", unit="frame", dynamic_ncols=True,
@@ -438,7 +421,9 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
     atomic_write_bytes(out_dir / SUMMARY_FILE, strict_json(summary, indent=2).encode())
     print(f"frames {summary['frames']} (failed {summary['frames_failed']}), objects {summary['objects']} "
           f"(failed {summary['objects_failed']}), {summary['fps']:.2f} FPS")
-    print("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in summary["median_ms"].items() if v is not None))
+    if not args.quiet:
+        print("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in summary["median_ms"].items()
+                                                if v is not None))
     if interrupted is not None:
         return interrupted.exit_code
     return 0 if summary["frames_failed"] == 0 and save_memory_error is None else 1

@@ -20,6 +20,7 @@ from typing import Any, ContextManager, Protocol
 import numpy as np
 
 from mempose.atomic import atomic_write_bytes
+from mempose.cli_common import UsageError
 from mempose.conventions import NOCS_CLASS_IDS, Intrinsics, nocs_class_id
 from mempose.data.detections import MAX_DETECTION_FILE_BYTES, DetectionError, read_category_names
 from mempose.data.frames import (
@@ -37,7 +38,6 @@ from mempose.runtime.outputs import (
     POSES_FILE,
     LineTally,
     MemoryCheckpoint,
-    UsageError,
     results_path,
     strict_json,
     vis_path,
