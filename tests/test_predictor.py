@@ -232,3 +232,16 @@ def test_frame_id_seed_matches_mempose_run_rule(predictor, frame):
     a = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, instances_of(frame), seed=seed)
     b = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, instances_of(frame), seed=seed)
     np.testing.assert_array_equal(a[0].T, b[0].T)
+
+
+def test_a_predictor_around_an_open_session_gives_the_same_poses(predictor, frame):
+    from mempose.runtime.predictor import Predictor as PredictorClass
+
+    wrapped = PredictorClass.from_session(predictor.session, max_depth=predictor.max_depth)
+    assert wrapped.session is predictor.session and wrapped.categories == predictor.categories
+    seed = (0, zlib.crc32(frame.path.encode()))
+    a = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, instances_of(frame), seed=seed)
+    b = wrapped.predict(frame.rgb, frame.depth_m, frame.intrinsics, instances_of(frame), seed=seed)
+    assert a and all(np.array_equal(p.T, q.T) for p, q in zip(a, b, strict=True))
+    with pytest.raises(ValueError, match="max_depth"):
+        PredictorClass.from_session(predictor.session, max_depth=-1.0)

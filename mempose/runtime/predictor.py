@@ -137,12 +137,24 @@ class Predictor:
         max_depth: float | None = None,
         allow_unverified: bool = False,
     ) -> None:
-        if max_depth is not None and not (isinstance(max_depth, (int, float)) and np.isfinite(max_depth)
-                                          and max_depth > 0):
-            raise ValueError(f"max_depth must be a positive number of metres, got {max_depth!r}")
-        self.session = PoseSession(model_dir, memory_mode=memory, threads=threads, seed=seed, backend=backend,
-                                   precision=precision, max_batch=max_batch, allow_unverified=allow_unverified)
-        self.model_dir = Path(model_dir)
+        _check_max_depth(max_depth)
+        session = PoseSession(model_dir, memory_mode=memory, threads=threads, seed=seed, backend=backend,
+                              precision=precision, max_batch=max_batch, allow_unverified=allow_unverified)
+        self._attach(session, memory_bank, seed, max_depth)
+
+    @classmethod
+    def from_session(cls, session: PoseSession, seed: int = 0, max_depth: float | None = None) -> "Predictor":
+        """A Predictor around a :class:`PoseSession` opened elsewhere (e.g. a benchmark's); ``seed`` seeds
+        the sampling generator only (the session's memory noise was seeded when it was opened)."""
+        _check_max_depth(max_depth)
+        predictor = cls.__new__(cls)
+        predictor._attach(session, None, seed, max_depth)
+        return predictor
+
+    def _attach(self, session: PoseSession, memory_bank: str | os.PathLike | None, seed: int,
+                max_depth: float | None) -> None:
+        self.session = session
+        self.model_dir = Path(session.model_dir)
         self.manifest = self.session.manifest
         prep = self.manifest.preprocessing
         self.categories: list[str] = list(self.manifest.categories)
@@ -336,6 +348,12 @@ class Predictor:
             reason += (f"; {far} mask pixels lie at or beyond the {self.max_depth:g} m depth limit "
                        f"(max_depth / --max-depth)")
         return reason
+
+
+def _check_max_depth(max_depth: Any) -> None:
+    if max_depth is not None and not (isinstance(max_depth, (int, float)) and np.isfinite(max_depth)
+                                      and max_depth > 0):
+        raise ValueError(f"max_depth must be a positive number of metres, got {max_depth!r}")
 
 
 def _describe(value: Any) -> str:

@@ -43,6 +43,7 @@ from mempose.runtime.outputs import (
     vis_path,
 )
 from mempose.runtime.predictor import STAGES, InstanceMask, Predictor
+from mempose.runtime.session import PoseSession
 
 DETECTIONS_SUFFIX = ".json"  # DIR/<frame name>.json (mempose.data.detections)
 
@@ -199,10 +200,11 @@ class Runner:
     ``preprocess`` includes reading the frame's files, ``postprocess`` writing its outputs.
     """
 
-    def __init__(self, predictor: Predictor, source: FrameSource, out_dir: Path, vis: bool, seed: int = 0,
-                 append: bool = False, checkpoint: MemoryCheckpoint | None = None,
+    def __init__(self, predictor: Predictor | PoseSession, source: FrameSource, out_dir: Path, vis: bool,
+                 seed: int = 0, append: bool = False, checkpoint: MemoryCheckpoint | None = None,
                  signals: SignalGuard | None = None) -> None:
-        self.predictor = predictor
+        # A bare session (benchmarks open their own) is wrapped: the poses are the Predictor's either way.
+        self.predictor = predictor if isinstance(predictor, Predictor) else Predictor.from_session(predictor, seed)
         self.source = source
         self.out_dir = out_dir
         self.vis = vis
