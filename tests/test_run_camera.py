@@ -168,3 +168,19 @@ def test_unlabelled_ids_empty_frames_merged_labels_and_size_mismatch(capture, re
     mismatch = by_frame["000003"]
     assert mismatch["status"] == "error"
     assert "color/000003.png 480x640, depth/000003.png 240x320" in mismatch["error"]
+
+
+@pytest.mark.parametrize("content, reason", [
+    ({"fx": 600.0, "fy": 600.0, "cx": 320.0}, "lacks cy"),
+    ({**CAMERA, "depth_scale": 0}, "depth_scale must be a positive finite number"),
+    ({**CAMERA, "fx": -1}, "fx must be positive"),
+])
+def test_a_bad_camera_file_is_a_usage_error_naming_the_field(capture, content, reason, tmp_path, capsys):
+    camera_file = tmp_path / "sensor.json"
+    camera_file.write_text(json.dumps(content))
+    before = snapshot(tmp_path)
+    assert run_main(["--images", str(capture), "--model", str(tmp_path / "no_model"), "--out", str(tmp_path / "out"),
+                     "--no-progress", "--camera", str(camera_file)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"mempose-run: --camera {camera_file}: ") and reason in line
+    assert_unchanged(before, tmp_path)

@@ -3,6 +3,7 @@ to end on rendered frames, and the checks at the start (exit 2, nothing changed)
 from __future__ import annotations
 
 import json
+import shutil
 import zlib
 from pathlib import Path
 
@@ -128,3 +129,32 @@ def test_detections_checked_at_the_start(case, rendered_frames, tmp_path, capsys
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("mempose-run: ") and reason in line and "no_model" not in line
     assert_unchanged(before, tmp_path)
+
+
+def test_detections_in_the_simple_layout_replace_masks_and_labels(rendered_frames, tiny_model_dir, tmp_path):
+    from test_run import make_simple_layout
+
+    stem = (rendered_frames / "test_list.txt").read_text().split()[0]
+    capture = tmp_path / "capture"
+    make_simple_layout(rendered_frames, capture, stem)
+    assert run_main(["--images", str(capture), "--model", str(tiny_model_dir), "--out", str(tmp_path / "masks_out"),
+                     "--no-progress"]) == 0
+    (from_masks,) = read_jsonl(tmp_path / "masks_out" / "poses.jsonl")
+    ids = cv2.imread(str(capture / "masks" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    labels = json.loads((capture / "labels.json").read_text())
+    detections = tmp_path / "detections"
+    detections.mkdir()
+    (detections / "000000.json").write_text(json.dumps(
+        [{"category": labels[str(o["instance_id"])], "segmentation": encode_rle(ids == o["instance_id"])}
+         for o in from_masks["objects"]]))
+    shutil.rmtree(capture / "masks")
+    (capture / "labels.json").unlink()
+    assert run_main(["--images", str(capture), "--model", str(tiny_model_dir), "--out", str(tmp_path / "out"),
+                     "--detections", str(detections), "--no-progress"]) == 0
+    (record,) = read_jsonl(tmp_path / "out" / "poses.jsonl")
+    assert record["files"] == {"color": "color/000000.png", "depth": "depth/000000.png",
+                               "detections": str((detections / "000000.json").resolve())}
+    assert len(record["objects"]) == len(from_masks["objects"]) > 0
+    for obj, ref in zip(record["objects"], from_masks["objects"]):
+        assert obj["category"] == ref["category"] and obj["bbox"] == ref["bbox"]
+        assert obj["T"] == ref["T"] and obj["size"] == ref["size"]
