@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 from fsguard import assert_unchanged, snapshot
+from test_run import make_simple_layout, read_jsonl
 
 from mempose.runtime.run import main as run_main
-from test_run import make_simple_layout, read_jsonl
 
 CAMERA = {"fx": 591.0125, "fy": 590.16775, "cx": 322.525, "cy": 244.11084}
 

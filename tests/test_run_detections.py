@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 from fsguard import assert_unchanged, snapshot
+from test_run import read_jsonl
 
 from mempose import Predictor
 from mempose.data.detections import encode_rle, polygon_mask
 from mempose.data.frames import read_nocs_frame
 from mempose.runtime.predictor import InstanceMask
 from mempose.runtime.run import main as run_main
-from test_run import read_jsonl
 
 
 def polygons_of(mask: np.ndarray) -> list[list[float]]:

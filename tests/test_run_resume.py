@@ -13,11 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fsguard import assert_unchanged, snapshot
+from test_run_safety import (
+    CHILD_TIMEOUT_S,
+    one_line,
+    run_args,
+    run_child,
+    six_frames,
+    start_run,
+    strict_json_file,
+    strict_json_lines,
+    wait_for_lines,
+)
 
 from mempose.memory_bank import MemoryBank
 from mempose.runtime.run import main as run_main
-from test_run_safety import (CHILD_TIMEOUT_S, one_line, run_args, run_child, six_frames, start_run,
-                             strict_json_file, strict_json_lines, wait_for_lines)
 
 FRAMES = 6
 MODES = {"frozen": [], "update": ["--update-memory"]}

@@ -20,11 +20,11 @@ import cv2
 import numpy as np
 import pytest
 from fsguard import assert_unchanged, snapshot
+from test_run import make_simple_layout
 
 from mempose.memory_bank import MemoryBank
 from mempose.runtime.manifest import write_manifest
 from mempose.runtime.run import main as run_main
-from test_run import make_simple_layout
 
 RUN_COMMAND = [sys.executable, "-m", "mempose.runtime.run"]
 CHILD_TIMEOUT_S = 300

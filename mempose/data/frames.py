@@ -36,8 +36,15 @@ from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from mempose.conventions import (CAMERA25_INTRINSICS, DEFAULT_DEPTH_SCALE, NOCS_CATEGORIES, NOCS_CLASS_IDS,
-                                  REAL275_INTRINSICS, Intrinsics, nocs_category)
+from mempose.conventions import (
+    CAMERA25_INTRINSICS,
+    DEFAULT_DEPTH_SCALE,
+    NOCS_CATEGORIES,
+    NOCS_CLASS_IDS,
+    REAL275_INTRINSICS,
+    Intrinsics,
+    nocs_category,
+)
 from mempose.data.detections import DetectionError, read_detections
 from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
@@ -270,9 +277,10 @@ def decode_nocs_depth(image: np.ndarray, path: Path | str = "<depth>",
                       depth_scale: float = DEFAULT_DEPTH_SCALE) -> np.ndarray:
     """NOCS ``_depth.png`` (as decoded by OpenCV) -> (H, W) float32 metres.
 
-    uint16 single channel: ``depth_scale`` metres per unit (NOCS: millimetres). 8-bit 3-channel (CAMERA encoding): ``G * 256 + low`` where
-    G is channel 1 and the low byte is **channel 2** of the BGR array (what NOCS, SPD, DPDN and AG-Pose
-    ``load_depth`` read: ``depth[:, :, 1] * 256 + depth[:, :, 2]``); the value 32001 means no depth.
+    uint16 single channel: ``depth_scale`` metres per unit (NOCS: millimetres). 8-bit 3-channel (CAMERA
+    encoding): ``G * 256 + low`` millimetres where G is channel 1 and the low byte is **channel 2** of the
+    BGR array (what NOCS, SPD, DPDN and AG-Pose ``load_depth`` read: ``depth[:, :, 1] * 256 +
+    depth[:, :, 2]``); the value 32001 means no depth.
     """
     if image.ndim == 2 and image.dtype == np.uint16:
         return image.astype(np.float32) * np.float32(depth_scale)

@@ -34,7 +34,14 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from mempose.atomic import atomic_write_bytes
-from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, usage_error
+from mempose.cli_common import (
+    OneLineParser,
+    UsageError,
+    add_output_flags,
+    add_version,
+    progress_enabled,
+    usage_error,
+)
 from mempose.conventions import DEFAULT_DEPTH_SCALE, DEFAULT_MAX_DEPTH
 from mempose.data.frames import MAX_IMAGE_PIXELS, FrameError, read_camera_file
 from mempose.data.preprocess import Intrinsics
@@ -54,7 +61,12 @@ from mempose.runtime.outputs import (
 )
 from mempose.runtime.predictor import Predictor
 from mempose.runtime.runner import FrameSource, Runner, open_source
-from mempose.runtime.session import BACKENDS, DEFAULT_MAX_BATCH, PRECISIONS, check_precision_backend
+from mempose.runtime.session import (
+    BACKENDS,
+    DEFAULT_MAX_BATCH,
+    PRECISIONS,
+    check_precision_backend,
+)
 
 __all__ = ["Runner", "UsageError", "build_parser", "cli", "main", "open_source"]
 
@@ -354,7 +366,8 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
     state.lock = OutLock(out_dir)
     resume = plan_output(out_dir, settings, source.names, resume=args.resume, overwrite=args.overwrite,
                          check_lock=False)
-    checkpoint = MemoryCheckpoint(out_dir, session) if session.memory_mode == "update" and session.bank is not None else None
+    updating = session.memory_mode == "update" and session.bank is not None
+    checkpoint = MemoryCheckpoint(out_dir, session) if updating else None
     if resume is not None:
         if checkpoint is not None and resume.lines and checkpoint.restore() != resume.lines:
             raise UsageError(f"--resume: {out_dir / MEMORY_STATE_FILE} changed while starting; try again")

@@ -15,14 +15,18 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ContextManager, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from mempose.atomic import atomic_write_bytes
 from mempose.cli_common import UsageError
 from mempose.conventions import NOCS_CLASS_IDS, Intrinsics, nocs_class_id
-from mempose.data.detections import MAX_DETECTION_FILE_BYTES, DetectionError, read_category_names
+from mempose.data.detections import (
+    MAX_DETECTION_FILE_BYTES,
+    DetectionError,
+    read_category_names,
+)
 from mempose.data.frames import (
     MAX_IMAGE_PIXELS,
     Frame,
@@ -67,8 +71,8 @@ class FrameSource:
         return None if self.detections is None else self.detections / f"{name}{DETECTIONS_SUFFIX}"
 
     def read(self, name: str) -> Frame:
-        common = dict(intrinsics=self.intrinsics, max_pixels=self.max_pixels, depth_scale=self.depth_scale,
-                      detections=self.detections_file(name), category_names=self.category_names)
+        common = {"intrinsics": self.intrinsics, "max_pixels": self.max_pixels, "depth_scale": self.depth_scale,
+                  "detections": self.detections_file(name), "category_names": self.category_names}
         if self.layout == "simple":
             return read_simple_frame(self.root, name, **common)
         return read_nocs_frame(self.root, name, segmentation=self.segmentation.get(name), **common)
@@ -186,7 +190,7 @@ def results_record(frame: Frame, objects: list[dict]) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ runner
 class SignalGuard(Protocol):
-    def held(self) -> ContextManager[None]: ...
+    def held(self) -> contextlib.AbstractContextManager[None]: ...
 
 
 class Runner:
@@ -273,6 +277,7 @@ class Runner:
             timing["preprocess"] += read_ms
             post = time.perf_counter()
             for obj, pose in zip(wanted, poses):
+                obj["bbox"] = None if pose.bbox is None else list(pose.bbox)  # the box the crop was made from
                 if not pose.ok:
                     obj.update(status="error", error=pose.error)
                 elif not (np.isfinite(pose.T).all() and np.isfinite(pose.sRT).all()):
