@@ -373,3 +373,12 @@ def test_results_pickle_class_ids_are_nocs_ids_by_name():
     record = results_record(frame, objects)
     assert record["pred_class_ids"].tolist() == [6, 1]  # a category outside NOCS cannot be scored there
     assert len(record["pred_RTs"]) == len(record["pred_scores"]) == len(record["pred_bboxes"]) == 2
+
+
+def test_quiet_prints_the_result_line_only_and_no_bar_off_a_terminal(model_dir, nocs_frames, tmp_path, capsys):
+    assert run_main(["--images", str(nocs_frames), "--model", str(model_dir), "--out", str(tmp_path / "out"),
+                     "--quiet"]) == 0
+    captured = capsys.readouterr()
+    (line,) = captured.out.splitlines()
+    assert line.startswith("frames 4 (failed 0), objects ") and line.endswith(" FPS")
+    assert captured.err == ""  # stderr is no terminal here: no progress bar
