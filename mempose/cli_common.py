@@ -65,7 +65,11 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
         takes_value = action.option_strings and action.nargs != 0
         if takes_value and action.default not in (None, argparse.SUPPRESS) and "%(default)" not in text:
             notes.append("default: %(default)s")
-        return f"{text} ({'; '.join(notes)})" if notes else text
+        if not notes:
+            return text
+        if text.endswith(")"):  # one parenthesis: "x (y; default: z)", not "x (y) (default: z)"
+            return f"{text[:-1]}; {'; '.join(notes)})"
+        return f"{text} ({'; '.join(notes)})"
 
 
 class OneLineParser(argparse.ArgumentParser):

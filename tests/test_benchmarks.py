@@ -48,7 +48,7 @@ def test_fps_benchmark_writes_every_reported_key(tmp_path):
                 "encoder_fraction_of_ceiling", "memory_share_update"):
         assert isinstance(result[key], float) and math.isfinite(result[key]) and result[key] > 0, key
     assert result["openvino_fp32_ms_per_object"] is None  # not asked for
-    assert set(result["stages_ms"]) == {"preprocess", "fps", "encoder", "memory_update", "memory_read",
+    assert set(result["stages_ms"]) == {"preprocess", "sampling", "encoder", "memory_update", "memory_read",
                                         "pose_head", "postprocess"}
     assert result["settings"]["objects_per_batch"] == 2 and result["settings"]["threads"] == 2
     assert 0.7 < result["encoder_gflop_per_object"] < 0.9  # the tiny preset's counted FLOPs

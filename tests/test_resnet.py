@@ -642,13 +642,13 @@ def test_load_error_missing_file(tmp_path):
 def test_load_error_corrupt_file(tmp_path):
     path = tmp_path / "corrupt.pth"
     path.write_bytes(b"this is not a torch file" * 10)
-    with pytest.raises(ResNetLoadError, match="not a readable torch file") as info:
+    with pytest.raises(ResNetLoadError, match="not a readable torch checkpoint") as info:
         load_resnet18_imagenet(PSPResNet18(), path)
     assert str(path) in str(info.value)
     truncated = tmp_path / "truncated.pth"
     torch.save(synthetic(), truncated)
     truncated.write_bytes(truncated.read_bytes()[:5000])
-    with pytest.raises(ResNetLoadError, match="not a readable torch file"):
+    with pytest.raises(ResNetLoadError, match="not a readable torch checkpoint"):
         load_resnet18_imagenet(PSPResNet18(), truncated)
 
 

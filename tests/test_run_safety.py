@@ -473,7 +473,10 @@ def test_the_console_script_makes_the_global_pool_of_threads(tiny_model_dir, fra
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-1] == "pool 1"
     assert len(strict_json_lines(tmp_path / "out" / "poses.jsonl")) == 1
-    for bad, reason in (("0", "--threads must be at least 1"), ("abc", "invalid int value")):
+    done = _cli_child(run_args(tiny_model_dir, one, tmp_path / "out_default"))
+    assert done.returncode == 0 and done.stdout.splitlines()[-1] == "pool 0"  # onnxruntime's default size
+    for bad in ("0", "abc"):
+        reason = "a thread count must be a whole number of at least 1"
         before = snapshot(tmp_path)
         done = _cli_child(run_args(tmp_path / "no_model", one, tmp_path / "out2", "--threads", bad))
         assert done.returncode == 2 and reason in one_line(done.stderr)

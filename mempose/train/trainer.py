@@ -78,6 +78,7 @@ class TrainSettings:
     device: str = "auto"
     threads: int | None = None
     progress: bool = True
+    quiet: bool = False  # no status lines (resuming, nothing to do)
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -308,7 +309,8 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         history = json.loads(extra["history"])
         start_iter = int(payload["train_meta"]["iterations"])
         if rank == 0:
-            print(f"resuming {out_path} at iteration {start_iter}")
+            if not settings.quiet:
+                print(f"resuming {out_path} at iteration {start_iter}")
 
     net: torch.nn.Module = model
     if world > 1:
@@ -388,7 +390,8 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         progress.close()
     seconds = time.perf_counter() - t_start
     if start_iter >= settings.iters and rank == 0:
-        print(f"{out_path} already holds {start_iter} >= {settings.iters} iterations; nothing to do")
+        if not settings.quiet:
+            print(f"{out_path} already holds {start_iter} >= {settings.iters} iterations; nothing to do")
     return {"iterations": settings.iters, "seconds": seconds, "history": history, "rank": rank, "world": world,
             "model": model}
 
@@ -446,7 +449,7 @@ def _main(argv: list[str] | None) -> int:
         base_lr=args.base_lr, max_lr=args.max_lr, cycles=args.cycles, seed=args.seed,
         save_every=args.save_every, log_every=args.log_every, resume=args.resume, overwrite=args.overwrite,
         memory_length=args.memory_length, device=args.device, threads=args.threads,
-        progress=progress_enabled(args), extra_meta={"command": " ".join(sys.argv)},
+        progress=progress_enabled(args), quiet=args.quiet, extra_meta={"command": " ".join(sys.argv)},
     )
     try:
         if args.log:
