@@ -16,8 +16,9 @@ import contextlib
 import os
 import re
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO
 
 __all__ = ["atomic_write", "atomic_write_bytes", "fsync_directory", "remove_stale_temps", "temp_name_pattern"]
 

@@ -21,8 +21,9 @@ names to ids with :func:`nocs_class_id`, never by a model's own index.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal, Mapping
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -103,8 +104,8 @@ class Intrinsics:
     ``Intrinsics.REAL275`` and ``Intrinsics.CAMERA25`` are the NOCS datasets' cameras (640x480).
     """
 
-    REAL275: ClassVar["Intrinsics"]
-    CAMERA25: ClassVar["Intrinsics"]
+    REAL275: ClassVar[Intrinsics]
+    CAMERA25: ClassVar[Intrinsics]
 
     fx: float
     fy: float
@@ -122,12 +123,12 @@ class Intrinsics:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any]) -> "Intrinsics":
+    def from_mapping(cls, data: Mapping[str, Any]) -> Intrinsics:
         """From a dict with keys fx, fy, cx, cy (extra keys such as depth_scale are ignored)."""
         return cls(*(float(data[k]) for k in ("fx", "fy", "cx", "cy")))
 
     @classmethod
-    def from_matrix(cls, matrix: Any) -> "Intrinsics":
+    def from_matrix(cls, matrix: Any) -> Intrinsics:
         """From a 3x3 camera matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (skew must be 0)."""
         k = np.asarray(matrix, dtype=np.float64)
         if k.shape != (3, 3) or not np.all(np.isfinite(k)):

@@ -38,7 +38,8 @@ import os
 import pickle
 import pickletools
 import struct
-from typing import Any, BinaryIO, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 

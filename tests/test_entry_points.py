@@ -6,7 +6,6 @@ import sys
 import textwrap
 
 import pytest
-
 from fsguard import assert_unchanged, snapshot
 
 # Makes the named top-level modules unimportable, as in a runtime-only install.

@@ -18,8 +18,15 @@ import torch
 from fsguard import assert_unchanged, snapshot
 
 from mempose.export.cli import main as export_main
-from mempose.export.exporter import (PREVIOUS_MODEL, STAGED_MODEL, STAGING_MARKER, export_model, make_staging_dir,
-                                     remove_stale_staging, staging_prefix)
+from mempose.export.exporter import (
+    PREVIOUS_MODEL,
+    STAGED_MODEL,
+    STAGING_MARKER,
+    export_model,
+    make_staging_dir,
+    remove_stale_staging,
+    staging_prefix,
+)
 from mempose.model.config import get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.manifest import ManifestError, load_manifest

@@ -11,8 +11,9 @@ import json
 import math
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 import torch
@@ -22,8 +23,14 @@ from onnx import TensorProto, helper, save
 from mempose.export.exporter import export_model
 from mempose.model.config import get_preset
 from mempose.model.network import MemPose
-from mempose.runtime.manifest import (MANIFEST_NAME, MAX_MANIFEST_BYTES, ManifestError, load_manifest,
-                                      validate_manifest_data, write_manifest)
+from mempose.runtime.manifest import (
+    MANIFEST_NAME,
+    MAX_MANIFEST_BYTES,
+    ManifestError,
+    load_manifest,
+    validate_manifest_data,
+    write_manifest,
+)
 from mempose.runtime.session import PoseSession
 
 

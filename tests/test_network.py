@@ -1,7 +1,6 @@
 """The composed MemPose network: shapes per preset, seams, FPS chain, modes, gradients, checkpoints."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch

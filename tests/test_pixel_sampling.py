@@ -10,8 +10,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mempose.model.pixel_sampling import (GridPixelSampler, bilinear_axis_weights, bilinear_tap_table,
-                                          sample_grid_at_pixels)
+from mempose.model.pixel_sampling import (
+    GridPixelSampler,
+    bilinear_axis_weights,
+    bilinear_tap_table,
+    sample_grid_at_pixels,
+)
 from mempose.runtime.ort_env import open_session
 
 IMAGE = 224

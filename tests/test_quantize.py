@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+from test_run import read_jsonl
 
 from mempose.data.synth import main as synth_main
 from mempose.export.cli import main as export_main
@@ -17,7 +18,6 @@ from mempose.export.quantize import quantize_model_dir, rendered_test_batches, r
 from mempose.runtime.manifest import MANIFEST_NAME, ManifestError, load_manifest, sha256_of, write_manifest
 from mempose.runtime.run import main as run_main
 from mempose.runtime.session import PoseSession
-from test_run import read_jsonl
 
 SHIPPED_TINY = Path(__file__).resolve().parents[1] / "models" / "tiny.pt"
 CHECK_OBJECTS = 10

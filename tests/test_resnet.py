@@ -534,7 +534,7 @@ def test_gradients_reach_every_parameter():
 # ImageNet loader
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _synthetic(seed: int = 0) -> dict:
     return make_synthetic_resnet18_state_dict(seed=seed)
 

@@ -178,7 +178,7 @@ USAGE_CASES = {
     "intrinsics three numbers": lambda ctx: (["--intrinsics", "1,2,3"], "four numbers"),
     "seed negative": lambda ctx: (["--seed", "-1"], "--seed must be a non-negative integer"),
     "seed not a number": lambda ctx: (["--seed", "abc"], "invalid int value"),
-    "threads negative": lambda ctx: (["--threads", "-3"], "--threads must be at least 1"),
+    "threads negative": lambda ctx: (["--threads", "-3"], "a thread count must be a whole number of at least 1"),
     "max-batch zero": lambda ctx: (["--max-batch", "0"], "--max-batch must be at least 1"),
     "max-pixels zero": lambda ctx: (["--max-pixels", "0"], "--max-pixels must be at least 1"),
     "overwrite and resume": lambda ctx: (["--overwrite", "--resume"], "not allowed with argument"),

@@ -14,7 +14,8 @@ from mempose.data.dataset import NocsTrainDataset
 from mempose.data.synth import main as synth_main
 from mempose.model.checkpoint import read_checkpoint
 from mempose.model.network import MemPose
-from mempose.train.trainer import TrainSettings, batch_stream, epoch_batches, main as train_main, train
+from mempose.train.trainer import TrainSettings, batch_stream, epoch_batches, train
+from mempose.train.trainer import main as train_main
 
 
 @pytest.fixture(scope="module")

@@ -49,9 +49,9 @@ multiple of 4) samples per ring, so their vertex sets map onto themselves under 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
@@ -78,10 +78,10 @@ __all__ = [
 
 #: The NOCS categories in their class-id order (class_id = index + 1), and the ones whose geometry is
 #: rotation-symmetric about y (SYMMETRIC_CATEGORIES, re-exported): both from mempose.conventions.
-CATEGORIES: Tuple[str, ...] = NOCS_CATEGORIES
-CATEGORY_TO_CLASS_ID: Dict[str, int] = NOCS_CLASS_IDS
+CATEGORIES: tuple[str, ...] = NOCS_CATEGORIES
+CATEGORY_TO_CLASS_ID: dict[str, int] = NOCS_CLASS_IDS
 #: Part names per category; ``part_ids`` index into these.
-PART_NAMES: Dict[str, Tuple[str, ...]] = {
+PART_NAMES: dict[str, tuple[str, ...]] = {
     "bottle": ("body", "label", "cap"),
     "bowl": ("outer", "inner"),
     "camera": ("body", "lens", "glass", "accessory"),
@@ -120,10 +120,10 @@ class ShapeInstance:
     vertices: np.ndarray
     triangles: np.ndarray
     part_ids: np.ndarray
-    part_names: Tuple[str, ...]
+    part_names: tuple[str, ...]
     part_colors: np.ndarray
     sizes: np.ndarray
-    params: Dict[str, object] = field(default_factory=dict)
+    params: dict[str, object] = field(default_factory=dict)
 
     @property
     def class_id(self) -> int:
@@ -155,7 +155,7 @@ def instance_seed(split: str, k: int) -> int:
     raise ValueError(f"split must be 'train' or 'test', got {split!r}")
 
 
-def split_instance_seeds(split: str, count: int) -> List[int]:
+def split_instance_seeds(split: str, count: int) -> list[int]:
     """The first ``count`` instance seeds of a split."""
     return [instance_seed(split, k) for k in range(count)]
 
@@ -169,7 +169,7 @@ def instance_name(category: str, seed: int) -> str:
 # Mesh primitives
 # --------------------------------------------------------------------------------------------
 
-def revolve_profile(profile: np.ndarray, segments: int = DEFAULT_SEGMENTS) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def revolve_profile(profile: np.ndarray, segments: int = DEFAULT_SEGMENTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface of revolution of a (radius, height) polyline about the y axis.
 
     Args:
@@ -199,8 +199,8 @@ def revolve_profile(profile: np.ndarray, segments: int = DEFAULT_SEGMENTS) -> Tu
     theta = 2.0 * np.pi * np.arange(segments) / segments
     cos_t, sin_t = np.round(np.cos(theta), 15), np.round(np.sin(theta), 15)
 
-    ring_start: List[int] = []
-    vertices: List[np.ndarray] = []
+    ring_start: list[int] = []
+    vertices: list[np.ndarray] = []
     count = 0
     for r, y, pole in zip(radius, height, is_pole):
         ring_start.append(count)
@@ -213,8 +213,8 @@ def revolve_profile(profile: np.ndarray, segments: int = DEFAULT_SEGMENTS) -> Tu
 
     j = np.arange(segments)
     j_next = (j + 1) % segments
-    triangles: List[np.ndarray] = []
-    segment_ids: List[np.ndarray] = []
+    triangles: list[np.ndarray] = []
+    segment_ids: list[np.ndarray] = []
     for k in range(len(profile) - 1):
         a0, b0 = ring_start[k], ring_start[k + 1]
         if is_pole[k] and is_pole[k + 1]:
@@ -236,7 +236,7 @@ def revolve_profile(profile: np.ndarray, segments: int = DEFAULT_SEGMENTS) -> Tu
     )
 
 
-def box_mesh(center: Sequence[float], half_extents: Sequence[float]) -> Tuple[np.ndarray, np.ndarray]:
+def box_mesh(center: Sequence[float], half_extents: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box with outward normals: 24 vertices (4 per face, flat faces), 12 triangles."""
     center = np.asarray(center, dtype=np.float64)
     half = np.asarray(half_extents, dtype=np.float64)
@@ -262,7 +262,7 @@ def sweep_tube(
     radius_out_of_plane: float,
     segments: int = 16,
     cap_ends: bool = True,
-) -> Tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Elliptical tube swept along a centreline lying in the x-y plane (z = 0).
 
     Args:
@@ -314,14 +314,14 @@ def _rotate_y_axis_to_x(vertices: np.ndarray) -> np.ndarray:
 class _MeshBuilder:
     """Collects parts into one mesh with per-triangle part ids."""
 
-    def __init__(self, part_names: Tuple[str, ...]):
+    def __init__(self, part_names: tuple[str, ...]):
         self.part_names = part_names
-        self._vertices: List[np.ndarray] = []
-        self._triangles: List[np.ndarray] = []
-        self._part_ids: List[np.ndarray] = []
+        self._vertices: list[np.ndarray] = []
+        self._triangles: list[np.ndarray] = []
+        self._part_ids: list[np.ndarray] = []
         self._count = 0
 
-    def add(self, vertices: np.ndarray, triangles: np.ndarray, part: "str | np.ndarray") -> None:
+    def add(self, vertices: np.ndarray, triangles: np.ndarray, part: str | np.ndarray) -> None:
         if isinstance(part, str):
             part_ids = np.full(len(triangles), self.part_names.index(part), dtype=np.uint8)
         else:
@@ -331,7 +331,7 @@ class _MeshBuilder:
         self._part_ids.append(part_ids)
         self._count += len(vertices)
 
-    def build(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (
             np.concatenate(self._vertices, 0),
             np.concatenate(self._triangles, 0).astype(np.int32),
@@ -339,7 +339,7 @@ class _MeshBuilder:
         )
 
 
-def normalize_to_nocs(vertices: np.ndarray, origin: str = "box") -> Tuple[np.ndarray, np.ndarray]:
+def normalize_to_nocs(vertices: np.ndarray, origin: str = "box") -> tuple[np.ndarray, np.ndarray]:
     """Move and scale vertices into the NOCS frame.
 
     Args:
@@ -416,7 +416,7 @@ def _bottle(rng: np.random.Generator, segments: int):
     chamfer = rng.uniform(0.01, 0.025)
     neck_top = height - cap_height
 
-    points: List[Tuple[float, float]] = [(0.0, 0.012), (bottom_radius - chamfer, 0.0), (bottom_radius, chamfer)]
+    points: list[tuple[float, float]] = [(0.0, 0.012), (bottom_radius - chamfer, 0.0), (bottom_radius, chamfer)]
     # Body wall with an optional waist (water bottles); the radius eases from bottom to body.
     for t in _smooth_ramp(9)[1:]:
         y = chamfer + t * (body_top - chamfer)
@@ -474,11 +474,11 @@ def _bowl(rng: np.random.Generator, segments: int):
     power = rng.uniform(1.3, 3.0)
     height = foot_height + depth
 
-    def outer(eta: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    def outer(eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Rounded wall: spreads fast at the bottom, ends vertical at the rim.
         return foot_radius + (rim_radius - foot_radius) * (1.0 - (1.0 - eta) ** power), foot_height + depth * eta
 
-    points: List[Tuple[float, float]] = []
+    points: list[tuple[float, float]] = []
     if foot_height > 0.01:
         foot_width = min(0.08, 0.3 * foot_radius)
         points += [(0.0, foot_height * 0.4), (foot_radius - foot_width, foot_height * 0.4),

@@ -44,9 +44,9 @@ import pickle
 import re
 import sys
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -94,7 +94,7 @@ __all__ = [
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
 #: The cameras ``--intrinsics-preset`` names: REAL275's (``real``) and CAMERA25's (``camera``).
-INTRINSICS_PRESETS: Dict[str, conventions.Intrinsics] = {
+INTRINSICS_PRESETS: dict[str, conventions.Intrinsics] = {
     "real": conventions.REAL275_INTRINSICS,
     "camera": conventions.CAMERA25_INTRINSICS,
 }
@@ -104,7 +104,7 @@ MIN_VISIBLE_PIXELS = 64
 #: Per category: (which NOCS box axis the range measures, metric range in m). The axis is the
 #: object's height (y) for bottle, can, mug, its diameter (x) for bowls and its left-right width (z,
 #: the hinge / body width) for laptops and cameras.
-METRIC_SIZE_RANGES: Dict[str, Tuple[int, float, float]] = {
+METRIC_SIZE_RANGES: dict[str, tuple[int, float, float]] = {
     "bottle": (1, 0.15, 0.30),
     "bowl": (0, 0.12, 0.22),
     "camera": (2, 0.10, 0.16),
@@ -114,7 +114,7 @@ METRIC_SIZE_RANGES: Dict[str, Tuple[int, float, float]] = {
 }
 #: Parts that take the scene's random colour and texture; the others (glass, display, keys, metal)
 #: keep the instance's colour.
-PAINTABLE_PARTS: Dict[str, Tuple[str, ...]] = {
+PAINTABLE_PARTS: dict[str, tuple[str, ...]] = {
     "bottle": ("body", "label"),
     "bowl": ("outer", "inner"),
     "camera": ("body",),
@@ -149,7 +149,7 @@ class RenderCamera:
     height: int = IMAGE_HEIGHT
 
     @classmethod
-    def preset(cls, name: str) -> "RenderCamera":
+    def preset(cls, name: str) -> RenderCamera:
         """A preset's intrinsics (:data:`INTRINSICS_PRESETS`) at the NOCS image size, 640 x 480."""
         return cls(preset_intrinsics(name))
 
@@ -162,7 +162,7 @@ class RenderCamera:
         return np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu)], axis=-1)
 
 
-def as_render_camera(camera: "RenderCamera | conventions.Intrinsics") -> RenderCamera:
+def as_render_camera(camera: RenderCamera | conventions.Intrinsics) -> RenderCamera:
     """``camera`` itself, or bare intrinsics at the NOCS image size (640 x 480)."""
     return camera if isinstance(camera, RenderCamera) else RenderCamera(camera)
 
@@ -207,14 +207,14 @@ class SceneObject:
     translation: np.ndarray
     part_colors: np.ndarray
     texture: Texture
-    specular: Tuple[float, float] = (0.1, 20.0)
+    specular: tuple[float, float] = (0.1, 20.0)
 
 
 @dataclass
 class Scene:
     """An arrangement on the table plus its lighting; world frame y up, table at y = 0."""
 
-    objects: List[SceneObject]
+    objects: list[SceneObject]
     center: np.ndarray  # (3,) centre of the arrangement on the table
     radius: float  # horizontal radius (m) enclosing every footprint
     table_color: np.ndarray
@@ -222,8 +222,8 @@ class Scene:
     light_direction: np.ndarray  # (3,) unit, from the surface toward the light
     light_color: np.ndarray  # (3,) linear intensity
     ambient: np.ndarray  # (3,) linear
-    background: Tuple[np.ndarray, np.ndarray]  # sRGB colours at the top / bottom of the image
-    view_params: Dict[str, float] = field(default_factory=dict)
+    background: tuple[np.ndarray, np.ndarray]  # sRGB colours at the top / bottom of the image
+    view_params: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -254,8 +254,8 @@ class RenderedFrame:
     depth: np.ndarray
     mask: np.ndarray
     coord: np.ndarray
-    labels: Dict[str, np.ndarray]
-    meta: List[str]
+    labels: dict[str, np.ndarray]
+    meta: list[str]
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,7 +311,7 @@ def _random_texture(rng: np.random.Generator, base: np.ndarray, for_table: bool 
 def _place_footprints(rng: np.random.Generator, radii: np.ndarray, margin: float = 0.015) -> np.ndarray:
     """Non-overlapping disc centres (N, 2) on the table for footprints of the given radii."""
     region = 0.05 + 1.1 * math.sqrt(float(np.sum(radii**2)))
-    centers: List[np.ndarray] = []
+    centers: list[np.ndarray] = []
     for r in radii:
         for attempt in range(400):
             if attempt and attempt % 50 == 0:
@@ -334,8 +334,8 @@ def compose_scene(
     split: str = "train",
     instances_per_category: int = 32,
     mug_origin: str = "body",
-    num_objects: Optional[int] = None,
-    categories: Optional[Sequence[str]] = None,
+    num_objects: int | None = None,
+    categories: Sequence[str] | None = None,
 ) -> Scene:
     """Draw one table-top arrangement.
 
@@ -432,7 +432,7 @@ def _look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.
 
 
 def sample_view(rng: np.random.Generator, scene: Scene, frame_index: int,
-                camera: "RenderCamera | conventions.Intrinsics") -> CameraView:
+                camera: RenderCamera | conventions.Intrinsics) -> CameraView:
     """The ``frame_index``-th view of a scene: 0.4-1.2 m away, 20-60 deg down, sweeping in azimuth."""
     camera = as_render_camera(camera)
     params = scene.view_params
@@ -527,7 +527,7 @@ class SceneRenderer:
             )
         self.geometry_to_instance = np.array([BACKGROUND_ID] + [o.instance_id for o in scene.objects], np.int64)
 
-    def cast(self, view: CameraView, camera: "RenderCamera | conventions.Intrinsics") -> Dict[str, np.ndarray]:
+    def cast(self, view: CameraView, camera: RenderCamera | conventions.Intrinsics) -> dict[str, np.ndarray]:
         """Cast one ray per pixel.
 
         Returns (H, W[, k]) arrays: ``t_hit`` (= camera-frame z, inf on a miss), ``geometry_ids``,
@@ -544,7 +544,7 @@ class SceneRenderer:
         out["directions"] = directions
         return out
 
-    def visible_counts(self, hits: Dict[str, np.ndarray]) -> np.ndarray:
+    def visible_counts(self, hits: dict[str, np.ndarray]) -> np.ndarray:
         """(n_objects,) pixels hit per object."""
         ids = hits["geometry_ids"].astype(np.int64)
         ids = ids[ids != _INVALID_ID]
@@ -553,10 +553,10 @@ class SceneRenderer:
     def render(
         self,
         view: CameraView,
-        camera: "RenderCamera | conventions.Intrinsics",
+        camera: RenderCamera | conventions.Intrinsics,
         rng: np.random.Generator,
         noise: bool = True,
-        hits: Optional[Dict[str, np.ndarray]] = None,
+        hits: dict[str, np.ndarray] | None = None,
     ) -> RenderedFrame:
         """Render a frame from ``view``; ``rng`` drives only the sensor corruptions."""
         scene = self.scene
@@ -585,7 +585,7 @@ class SceneRenderer:
         albedo = np.zeros((count, 3), np.float32)  # linear RGB
         spec_weight = np.zeros(count, np.float32)
         spec_power = np.ones(count, np.float32)
-        handle_pixels: Dict[int, int] = {}
+        handle_pixels: dict[int, int] = {}
 
         table = geometry == 0
         tp = world_points[table]
@@ -759,7 +759,7 @@ def encode_coord(coord: np.ndarray, mask: np.ndarray) -> np.ndarray:
 FRAME_SUFFIXES = ("_color.png", "_depth.png", "_mask.png", "_coord.png", "_meta.txt", "_label.pkl")
 
 
-def write_frame(stem: "str | os.PathLike", frame: RenderedFrame) -> None:
+def write_frame(stem: str | os.PathLike, frame: RenderedFrame) -> None:
     """Write ``<stem>_color.png``, ``_depth.png``, ``_mask.png``, ``_coord.png``, ``_meta.txt``,
     ``_label.pkl`` in the formats of docs/data_formats.md."""
     stem = str(stem)
@@ -789,7 +789,7 @@ def render_scene_frames(
     scene: Scene,
     rng: np.random.Generator,
     num_frames: int,
-    camera: "RenderCamera | conventions.Intrinsics",
+    camera: RenderCamera | conventions.Intrinsics,
     noise: bool = True,
     max_view_tries: int = 6,
 ) -> Iterator[RenderedFrame]:
@@ -832,7 +832,7 @@ def _load_dataset_json(path: Path) -> dict:
     return data
 
 
-def _scene_stems(split: str, frames: int, frames_per_scene: int) -> List[List[str]]:
+def _scene_stems(split: str, frames: int, frames_per_scene: int) -> list[list[str]]:
     """The frame stems a run writes, scene by scene: ``<split>/scene_<k>/<i:04d>`` (k from 1)."""
     scenes = []
     for scene_index in range(1, math.ceil(frames / frames_per_scene) + 1):
@@ -841,7 +841,7 @@ def _scene_stems(split: str, frames: int, frames_per_scene: int) -> List[List[st
     return scenes
 
 
-def _own_stems(out: Path, split: str) -> List[str]:
+def _own_stems(out: Path, split: str) -> list[str]:
     """The stems of ``<split>_list.txt`` that have the shape mempose-synth writes (nothing else is its own)."""
     list_file = out / f"{split}_list.txt"
     if not list_file.is_file():
@@ -850,8 +850,8 @@ def _own_stems(out: Path, split: str) -> List[str]:
     return [line for line in list_file.read_text().splitlines() if pattern.fullmatch(line)]
 
 
-def check_output_dir(out: "str | os.PathLike", split: str, frames: int, frames_per_scene: int,
-                     overwrite: bool = False) -> List[str]:
+def check_output_dir(out: str | os.PathLike, split: str, frames: int, frames_per_scene: int,
+                     overwrite: bool = False) -> list[str]:
     """Refuse an output folder that would make mempose-synth overwrite files it did not write.
 
     Returns:
@@ -900,7 +900,7 @@ def _remove_frames(out: Path, stems: Sequence[str]) -> None:
 
 
 def generate(
-    out_dir: "str | os.PathLike",
+    out_dir: str | os.PathLike,
     frames: int,
     seed: int = 0,
     split: str = "train",
@@ -937,7 +937,7 @@ def generate(
     out = Path(out_dir)
     _remove_frames(out, stale)
     start = time.perf_counter()
-    stems: List[str] = []
+    stems: list[str] = []
     objects_per_category = {c: 0 for c in CATEGORIES}
     used_instances = {c: set() for c in CATEGORIES}
     scene_stems = _scene_stems(split, frames, frames_per_scene)
@@ -1039,7 +1039,7 @@ def _intrinsics_preset(args: argparse.Namespace) -> str:
     return args.intrinsics_preset or "real"
 
 
-def _main(argv: Optional[Sequence[str]]) -> int:
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     preset = _intrinsics_preset(args)
     try:
@@ -1067,7 +1067,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     return 0
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``mempose-synth``: exit 0, or 2 with one line on stderr for a usage error."""
     return run_cli(PROG, lambda: _main(argv))
 

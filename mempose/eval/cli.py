@@ -21,8 +21,9 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from mempose.atomic import atomic_write_bytes
 from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, run_cli

@@ -19,7 +19,8 @@ Class ids index ``synset_names`` (``BG`` = 0, bottle = 1, ..., mug = 6).
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -34,20 +34,20 @@ import tempfile
 import threading
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import onnx
 import torch
 
 import mempose
+from mempose.atomic import fsync_directory
 from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS, MEMORY_MODES
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
-from mempose.atomic import fsync_directory
-from mempose.export.quantize import (DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir,
-                                     refusal_message)
+from mempose.export.quantize import DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir, refusal_message
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
@@ -509,7 +509,7 @@ class InterruptGuard:
         self.holding = False
         self.previous: dict[int, Any] = {}
 
-    def __enter__(self) -> "InterruptGuard":
+    def __enter__(self) -> InterruptGuard:
         if threading.current_thread() is threading.main_thread():
             for signum in self.SIGNALS:
                 if signal.getsignal(signum) is not signal.SIG_IGN:

@@ -73,9 +73,10 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -205,8 +206,8 @@ def rendered_test_batches(count: int, num_points: int, image_size: int, categori
     int64, ``category`` (B,) int64 indices into ``categories`` (objects of other categories and
     objects with too few depth pixels are skipped). Deterministic for a seed.
     """
-    from mempose.data import synth
     from mempose.conventions import REAL275_INTRINSICS
+    from mempose.data import synth
     from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
     from mempose.data.shapes import CATEGORIES
 

@@ -47,12 +47,14 @@ import json
 import math
 import os
 import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Union
 
 import numpy as np
 
 from mempose.atomic import atomic_write
+
 # Re-exported: callers of the bank take its strategies, modes and Gumbel clip from here or conventions.
 from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES
 
@@ -74,13 +76,13 @@ __all__ = [
 FORMAT_VERSION = 1
 
 PathLike = Union[str, "os.PathLike[str]"]
-CategoryIndex = Union[int, np.integer, np.ndarray, Sequence[int]]
+CategoryIndex = int | np.integer | np.ndarray | Sequence[int]
 
 
 class MemoryBankError(ValueError):
     """A memory bank could not be loaded or built; the message names the file (if any) and why."""
 
-    def __init__(self, reason: str, path: Optional[PathLike] = None) -> None:
+    def __init__(self, reason: str, path: PathLike | None = None) -> None:
         self.reason = reason
         self.path = None if path is None else os.fspath(path)
         super().__init__(reason if self.path is None else f"memory bank {self.path}: {reason}")
@@ -139,13 +141,13 @@ def bank_checksum(bank: np.ndarray, fill: np.ndarray, fifo_ptr: np.ndarray) -> s
 # --------------------------------------------------------------------------- validation helpers
 
 
-def _check_choice(name: str, value: str, choices: Tuple[str, ...]) -> str:
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
     if value not in choices:
         raise ValueError(f"unknown {name} {value!r}; choose from {choices}")
     return value
 
 
-def _as_index_array(name: str, values: Any, shape: Tuple[int, ...]) -> np.ndarray:
+def _as_index_array(name: str, values: Any, shape: tuple[int, ...]) -> np.ndarray:
     array = np.asarray(values)
     if array.dtype.kind not in "iu":
         raise ValueError(f"{name} must hold integers, got dtype {array.dtype}")
@@ -182,9 +184,9 @@ class MemoryBank:
         strategy: str = "merge_gumbel",
         gumbel_scale: float = 0.1,
         topk: int = 4,
-        categories: Optional[Sequence[str]] = None,
+        categories: Sequence[str] | None = None,
         mode: str = "frozen",
-        seed: Optional[int] = None,
+        seed: int | None = None,
     ) -> None:
         bank_arr = np.asarray(bank)
         if bank_arr.ndim != 3 or bank_arr.dtype.kind != "f":
@@ -204,7 +206,7 @@ class MemoryBank:
             raise ValueError(f"topk must be a positive integer, got {topk!r}")
         if not math.isfinite(float(gumbel_scale)):
             raise ValueError(f"gumbel_scale must be finite, got {gumbel_scale!r}")
-        names: Optional[Tuple[str, ...]] = None
+        names: tuple[str, ...] | None = None
         if categories is not None:
             names = tuple(str(name) for name in categories)
             if len(names) != num_categories:
@@ -224,7 +226,7 @@ class MemoryBank:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def empty(cls, num_categories: int, length: int, dim: int, **kwargs: Any) -> "MemoryBank":
+    def empty(cls, num_categories: int, length: int, dim: int, **kwargs: Any) -> MemoryBank:
         """A bank at the start of warm-up: zeros, ``fill = fifo_ptr = 0``. kwargs go to the constructor."""
         return cls(
             np.zeros((num_categories, length, dim), dtype=np.float32),
@@ -242,10 +244,10 @@ class MemoryBank:
         strategy: str,
         gumbel_scale: float = 0.1,
         topk: int = 4,
-        categories: Optional[Sequence[str]] = None,
+        categories: Sequence[str] | None = None,
         mode: str = "frozen",
-        seed: Optional[int] = None,
-    ) -> "MemoryBank":
+        seed: int | None = None,
+    ) -> MemoryBank:
         """Build a bank from the NumPy arrays of a torch state dict (``{k: v.numpy()}``).
 
         Reads ``prefix + "bank"``, ``"fill"`` and ``"fifo_ptr"``. The strategy is not in the state
@@ -265,7 +267,7 @@ class MemoryBank:
         except ValueError as err:
             raise MemoryBankError(f"invalid memory state: {err}") from err
 
-    def copy(self) -> "MemoryBank":
+    def copy(self) -> MemoryBank:
         """Independent copy: same buffers, settings and generator state (so the same future noise)."""
         other = MemoryBank(self._bank, self._fill, self._fifo_ptr, strategy=self.strategy,
                            gumbel_scale=self.gumbel_scale, topk=self.topk, categories=self.categories,
@@ -290,7 +292,7 @@ class MemoryBank:
         return self._bank.shape[2]
 
     @property
-    def shape(self) -> Tuple[int, int, int]:
+    def shape(self) -> tuple[int, int, int]:
         """(K, L, D)."""
         return tuple(self._bank.shape)  # type: ignore[return-value]
 
@@ -307,7 +309,7 @@ class MemoryBank:
         """(K,) bool: categories whose buffer is full (update rules and read are on)."""
         return self._fill >= self.length
 
-    def state(self) -> Dict[str, np.ndarray]:
+    def state(self) -> dict[str, np.ndarray]:
         """Copies of the buffers: ``bank`` (K, L, D) float32, ``fill`` and ``fifo_ptr`` (K,) int64."""
         return {"bank": self._bank.copy(), "fill": self._fill.copy(), "fifo_ptr": self._fifo_ptr.copy()}
 
@@ -344,7 +346,7 @@ class MemoryBank:
         """(B, L) float32 uniforms in [0, 1) from the bank's generator."""
         return self._rng.random((batch, self.length), dtype=np.float32)
 
-    def update(self, categories: np.ndarray, entries: np.ndarray, noise: Optional[np.ndarray] = None) -> None:
+    def update(self, categories: np.ndarray, entries: np.ndarray, noise: np.ndarray | None = None) -> None:
         """Apply a batch of entries in batch order (whatever :attr:`mode` says).
 
         Args:
@@ -391,8 +393,8 @@ class MemoryBank:
         self._bank, self._fill, self._fifo_ptr = bank, fill, ptr
 
     def step(
-        self, categories: np.ndarray, entries: np.ndarray, noise: Optional[np.ndarray] = None
-    ) -> Tuple[np.ndarray, np.ndarray]:
+        self, categories: np.ndarray, entries: np.ndarray, noise: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One runtime frame: update if :attr:`mode` is ``update`` (frozen draws no noise), then read.
 
         Args:
@@ -412,7 +414,7 @@ class MemoryBank:
         return self.rows(cats), self.warm()[cats]
 
     # ------------------------------------------------------------------ persistence
-    def metadata(self) -> Dict[str, Any]:
+    def metadata(self) -> dict[str, Any]:
         """The JSON metadata :meth:`save` writes (including the checksum of the current buffers)."""
         return {
             "format_version": FORMAT_VERSION,
@@ -444,12 +446,12 @@ class MemoryBank:
     def load(
         cls,
         path: PathLike,
-        expected_shape: Optional[Tuple[int, int, int]] = None,
-        expected_categories: Optional[Sequence[str]] = None,
+        expected_shape: tuple[int, int, int] | None = None,
+        expected_categories: Sequence[str] | None = None,
         *,
         mode: str = "frozen",
-        seed: Optional[int] = None,
-    ) -> "MemoryBank":
+        seed: int | None = None,
+    ) -> MemoryBank:
         """Read a bank written by :meth:`save`, verifying everything; failures raise MemoryBankError.
 
         Checks: the file exists and is an npz archive that reads back whole, each member's dtype,
@@ -527,7 +529,7 @@ MAX_METADATA_BYTES = 2**20
 _MEMBERS = ("bank", "fill", "fifo_ptr", "metadata")
 
 
-def _member_header(archive: zipfile.ZipFile, key: str, source: Path) -> Tuple[np.dtype, Tuple[int, ...], bool]:
+def _member_header(archive: zipfile.ZipFile, key: str, source: Path) -> tuple[np.dtype, tuple[int, ...], bool]:
     """dtype, shape, fortran order of ``<key>.npy`` from its header; its stored size must match them."""
     info = archive.getinfo(f"{key}.npy")
     with archive.open(info) as member:
@@ -549,7 +551,7 @@ def _member_header(archive: zipfile.ZipFile, key: str, source: Path) -> Tuple[np
 
 
 def _check_member_headers(archive: zipfile.ZipFile, source: Path,
-                          expected_shape: Optional[Tuple[int, int, int]]) -> None:
+                          expected_shape: tuple[int, int, int] | None) -> None:
     """Dtypes and shapes of the bank archive's members, from their headers, before any data is read."""
     headers = {key: _member_header(archive, key, source) for key in _MEMBERS}
     for name, dtype, ndim in (("bank", np.float32, 3), ("fill", np.int64, 1), ("fifo_ptr", np.int64, 1)):
@@ -573,7 +575,7 @@ def _check_member_headers(archive: zipfile.ZipFile, source: Path,
                               f"of at most {MAX_METADATA_BYTES} bytes", source)
 
 
-def read_bank_archive(path: PathLike, expected_shape: Optional[Tuple[int, int, int]] = None) -> Dict[str, np.ndarray]:
+def read_bank_archive(path: PathLike, expected_shape: tuple[int, int, int] | None = None) -> dict[str, np.ndarray]:
     """bank, fill, fifo_ptr and metadata of an archive :meth:`MemoryBank.save` wrote, each read only after
     its ``.npy`` header passed the checks (dtype, shape, :data:`MAX_BANK_ELEMENTS`, ``expected_shape``,
     :data:`MAX_METADATA_BYTES`, stored size): memory is bounded by those whatever the archive claims.

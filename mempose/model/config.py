@@ -86,14 +86,14 @@ class MemPoseConfig:
     def uses_memory(self) -> bool:
         return self.memory_length > 0
 
-    def replace(self, **changes: Any) -> "MemPoseConfig":
+    def replace(self, **changes: Any) -> MemPoseConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "MemPoseConfig":
+    def from_dict(cls, data: dict[str, Any]) -> MemPoseConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

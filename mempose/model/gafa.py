@@ -30,7 +30,7 @@ fc_delta, ``nbr_feat_mlp`` = fc_delta_1, ``kpt_rel_pos_mlp`` = fc_delta_l,
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn

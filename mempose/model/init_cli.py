@@ -19,7 +19,6 @@ from mempose.model.checkpoint import CheckpointError, check_replaceable
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
 
-
 PROG = "mempose-init"
 
 

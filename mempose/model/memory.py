@@ -40,7 +40,8 @@ How the paper's ambiguities are resolved
 from __future__ import annotations
 
 import math
-from typing import Callable, Literal
+from collections.abc import Callable
+from typing import Literal
 
 import torch
 from torch import Tensor, nn

@@ -24,13 +24,14 @@ Conventions
 from __future__ import annotations
 
 import os
-from typing import Any, NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from mempose.conventions import MEMORY_MODES
-from mempose.model.checkpoint import atomic_torch_save, make_checkpoint, read_checkpoint, CheckpointError
+from mempose.model.checkpoint import CheckpointError, atomic_torch_save, make_checkpoint, read_checkpoint
 from mempose.model.config import MemPoseConfig, get_preset
 from mempose.model.gafa import GeometricAwareFeatureAggregation
 from mempose.model.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor
@@ -301,7 +302,7 @@ class MemPose(nn.Module):
         elif mode not in MEMORY_MODES:
             raise ValueError(f"inference memory mode must be one of {MEMORY_MODES}, got {mode!r}")
 
-    def train(self, mode: bool = True) -> "MemPose":
+    def train(self, mode: bool = True) -> MemPose:
         super().train(mode)
         self.image_branch.keep_frozen_parts_in_eval()
         return self
@@ -316,7 +317,7 @@ class MemPose(nn.Module):
         atomic_torch_save(self.checkpoint_dict(train_meta, extra), path)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "MemPose":
+    def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> MemPose:
         """Rebuild a model (weights and memory buffers) from ``ckpt.pt``; eval mode, frozen memory."""
         payload = read_checkpoint(path)
         try:
@@ -334,6 +335,6 @@ class MemPose(nn.Module):
         return model.to(map_location).eval()
 
     @classmethod
-    def from_preset(cls, name: str, dinov2_weights: str | os.PathLike | None = None) -> "MemPose":
+    def from_preset(cls, name: str, dinov2_weights: str | os.PathLike | None = None) -> MemPose:
         return cls(get_preset(name), dinov2_weights=dinov2_weights)
 

@@ -29,7 +29,7 @@ Conventions:
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -43,15 +43,15 @@ from mempose.model.ops.knn import interpolate_features, pairwise_sq_dists
 __all__ = ["PointNet2MSG", "PointNetFeaturePropagation", "PointNetSetAbstractionMSG", "SharedMLP"]
 
 #: AG-Pose defaults (agpose_spec.md section 3); the points per level are conventions.FPS_NPOINTS.
-SA_RADII: Tuple[Tuple[float, ...], ...] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
-SA_NSAMPLES: Tuple[Tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
-SA_MLPS: Tuple[Tuple[Tuple[int, ...], ...], ...] = (
+SA_RADII: tuple[tuple[float, ...], ...] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
+SA_NSAMPLES: tuple[tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
+SA_MLPS: tuple[tuple[tuple[int, ...], ...], ...] = (
     ((16, 16, 32), (16, 16, 32)),
     ((32, 32, 64), (32, 32, 64)),
     ((64, 64, 128), (64, 64, 128)),
     ((128, 128, 256), (128, 128, 256)),
 )
-FP_MLPS: Tuple[Tuple[int, ...], ...] = ((512, 512), (256, 256), (256, 256), (128, 128))
+FP_MLPS: tuple[tuple[int, ...], ...] = ((512, 512), (256, 256), (256, 256), (128, 128))
 
 
 class SharedMLP(nn.Module):
@@ -73,7 +73,7 @@ class SharedMLP(nn.Module):
             raise ValueError(f"bad SharedMLP widths: {in_channels} -> {list(widths)}")
         conv = nn.Conv2d if dims == 2 else nn.Conv1d
         norm = nn.BatchNorm2d if dims == 2 else nn.BatchNorm1d
-        layers: List[nn.Module] = []
+        layers: list[nn.Module] = []
         width_in = in_channels
         for width in widths:
             layers += [conv(width_in, width, kernel_size=1, bias=False), norm(width), nn.ReLU()]
@@ -123,8 +123,8 @@ class PointNetSetAbstractionMSG(nn.Module):
         self.out_channels = sum(mlp.out_channels for mlp in self.mlps)
 
     def forward(
-        self, xyz: Tensor, feats: Optional[Tensor], centre_idx: Tensor
-    ) -> Tuple[Tensor, Tensor]:
+        self, xyz: Tensor, feats: Tensor | None, centre_idx: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """
         Args:
             xyz: (B, N, 3) incoming points.
@@ -166,7 +166,7 @@ class PointNetFeaturePropagation(nn.Module):
         self,
         fine_xyz: Tensor,
         coarse_xyz: Tensor,
-        fine_feats: Optional[Tensor],
+        fine_feats: Tensor | None,
         coarse_feats: Tensor,
     ) -> Tensor:
         """
@@ -246,7 +246,7 @@ class PointNet2MSG(nn.Module):
             coarse_width = fp.out_channels
         self.out_channels = coarse_width
 
-    def forward(self, points: Tensor, fps_idx: Optional[Sequence[Tensor]] = None) -> Tensor:
+    def forward(self, points: Tensor, fps_idx: Sequence[Tensor] | None = None) -> Tensor:
         """
         Args:
             points: (B, N, 3) centred object points in metres.
@@ -261,8 +261,8 @@ class PointNet2MSG(nn.Module):
             fps_idx = fps_index_chain(points, self.npoints)
         if len(fps_idx) != len(self.sa_layers):
             raise ValueError(f"expected {len(self.sa_layers)} FPS levels, got {len(fps_idx)}")
-        level_xyz: List[Tensor] = [points]
-        level_feats: List[Optional[Tensor]] = [None]
+        level_xyz: list[Tensor] = [points]
+        level_feats: list[Tensor | None] = [None]
         for sa, centre_idx in zip(self.sa_layers, fps_idx):
             xyz, feats = sa(level_xyz[-1], level_feats[-1], centre_idx)
             level_xyz.append(xyz)

@@ -18,7 +18,7 @@ Conventions:
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch.nn as nn
 from torch import Tensor

@@ -21,7 +21,7 @@ This module must not import torch (the runtime never loads it); open3d is import
 
 from __future__ import annotations
 
-from typing import List, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -127,7 +127,7 @@ def farthest_point_sample(points: np.ndarray, npoint: int, backend: str = "numpy
 
 def fps_index_chain(
     points: np.ndarray, npoints: Sequence[int] = FPS_NPOINTS, backend: str = "numpy"
-) -> List[np.ndarray]:
+) -> list[np.ndarray]:
     """Index chain for the PointNet++ set-abstraction levels.
 
     Level 0 samples ``npoints[0]`` of the input points; level l samples ``npoints[l]`` of the
@@ -143,7 +143,7 @@ def fps_index_chain(
         list of int64 arrays with shapes (..., npoints[0]), (..., npoints[1]), ...
     """
     level_points = np.asarray(points).astype(np.float32)
-    chain: List[np.ndarray] = []
+    chain: list[np.ndarray] = []
     for npoint in npoints:
         idx = farthest_point_sample(level_points, npoint, backend=backend)
         chain.append(idx)

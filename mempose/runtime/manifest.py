@@ -35,9 +35,10 @@ import math
 import os
 import re
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from mempose import conventions
 from mempose.atomic import atomic_write_bytes
@@ -398,7 +399,7 @@ class TensorSpec:
         return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TensorSpec":
+    def from_dict(cls, data: dict[str, Any]) -> TensorSpec:
         return cls(str(data["name"]), str(data["dtype"]), tuple(data["shape"]))
 
 
@@ -413,7 +414,7 @@ class GraphSpec:
                 "outputs": [t.to_dict() for t in self.outputs]}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "GraphSpec":
+    def from_dict(cls, data: dict[str, Any]) -> GraphSpec:
         return cls(str(data["file"]), tuple(TensorSpec.from_dict(t) for t in data["inputs"]),
                    tuple(TensorSpec.from_dict(t) for t in data["outputs"]))
 

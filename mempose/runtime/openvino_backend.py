@@ -79,7 +79,7 @@ class PortName:
     shape: tuple[int | None, ...] | None = None
 
     @classmethod
-    def of(cls, port: Any) -> "PortName":
+    def of(cls, port: Any) -> PortName:
         """From an OpenVINO port (a compiled or read model's input or output)."""
         element = port.get_element_type().get_type_name()
         partial = port.get_partial_shape()

@@ -32,9 +32,10 @@ import tempfile
 import time
 import traceback
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -199,7 +200,7 @@ class LineTally:
     timing_ms: dict[str, float]
 
     @classmethod
-    def of(cls, record: dict[str, Any]) -> "LineTally":
+    def of(cls, record: dict[str, Any]) -> LineTally:
         objects = record["objects"]
         return cls(str(record["status"]), len(objects), sum(o["status"] != "ok" for o in objects),
                    len(record["warnings"]), {stage: float(record["timing_ms"].get(stage, 0.0)) for stage in STAGES})

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -143,7 +144,7 @@ class Predictor:
         self._attach(session, memory_bank, seed, max_depth)
 
     @classmethod
-    def from_session(cls, session: PoseSession, seed: int = 0, max_depth: float | None = None) -> "Predictor":
+    def from_session(cls, session: PoseSession, seed: int = 0, max_depth: float | None = None) -> Predictor:
         """A Predictor around a :class:`PoseSession` opened elsewhere (e.g. a benchmark's); ``seed`` seeds
         the sampling generator only (the session's memory noise was seeded when it was opened)."""
         _check_max_depth(max_depth)

@@ -25,13 +25,15 @@ import argparse
 import contextlib
 import hashlib
 import math
+import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from mempose.atomic import atomic_write_bytes
 from mempose.cli_common import (
@@ -102,7 +104,7 @@ class StopSignals:
             return
         raise Interrupted(signum)
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
             for signum in SIGNAL_EXIT_CODES:
                 self._previous[signum] = signal.signal(signum, self._handle)
@@ -198,7 +200,7 @@ def run_settings(args: argparse.Namespace, source: FrameSource) -> dict[str, Any
         "images": str(source.root.resolve()),
         "layout": source.layout,
         "frames": {"count": len(source.names),
-                   "sha256": hashlib.sha256("\n".join(source.names).encode()).hexdigest()},
+                   "sha256": hashlib.sha256(os.fsencode("\n".join(source.names))).hexdigest()},
         "segmentation": str(Path(args.segmentation).resolve()) if args.segmentation else None,
         "detections": str(source.detections.resolve()) if source.detections is not None else None,
         "intrinsics": source.intrinsics.to_dict() if source.intrinsics is not None else None,

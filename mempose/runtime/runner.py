@@ -243,7 +243,7 @@ class Runner:
 
     def frame_seed(self, name: str) -> tuple[int, int]:
         """The sampling seed of a frame: (run seed, crc32 of its name), the Predictor's documented rule."""
-        return self.seed, zlib.crc32(name.encode())
+        return self.seed, zlib.crc32(os.fsencode(name))  # the name as the file system has it (non-UTF-8 names too)
 
     def process(self, index: int, name: str) -> dict[str, Any]:
         start = time.perf_counter()

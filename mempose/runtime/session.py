@@ -49,10 +49,21 @@ import onnxruntime as ort
 from mempose.conventions import MEMORY_MODES
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
-from mempose.runtime.manifest import (BATCH_AXIS, GRAPH_NAMES, ORT_TENSOR_TYPES, Manifest, ManifestError,
-                                      TensorSpec, load_manifest)
-from mempose.runtime.openvino_backend import (OpenVinoGraph, OpenVinoSplitGraph, open_openvino_graph,
-                                               open_openvino_split_graph)
+from mempose.runtime.manifest import (
+    BATCH_AXIS,
+    GRAPH_NAMES,
+    ORT_TENSOR_TYPES,
+    Manifest,
+    ManifestError,
+    TensorSpec,
+    load_manifest,
+)
+from mempose.runtime.openvino_backend import (
+    OpenVinoGraph,
+    OpenVinoSplitGraph,
+    open_openvino_graph,
+    open_openvino_split_graph,
+)
 from mempose.runtime.ort_env import open_session
 
 BACKENDS = ("onnxruntime", "openvino")

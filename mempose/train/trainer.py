@@ -30,9 +30,10 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,8 +41,15 @@ import torch.distributed as dist
 from torch import Tensor
 
 from mempose.atomic import atomic_write_bytes
-from mempose.cli_common import (OneLineParser, UsageError, add_output_flags, add_version, progress_enabled, run_cli,
-                                threads_arg)
+from mempose.cli_common import (
+    OneLineParser,
+    UsageError,
+    add_output_flags,
+    add_version,
+    progress_enabled,
+    run_cli,
+    threads_arg,
+)
 from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
 from mempose.model.config import PRESETS, MemPoseConfig, get_preset
 from mempose.model.losses import MemPoseLoss

@@ -14,8 +14,6 @@ smallest keys with ``topk``; hits come first in index order, and no loop runs ov
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -30,7 +28,7 @@ def ball_query(
     points_xyz: Tensor,
     radius: float,
     nsample: int,
-    sq_dists: Optional[Tensor] = None,
+    sq_dists: Tensor | None = None,
 ) -> Tensor:
     """Indices of the first ``nsample`` points inside the ball around each query.
 

@@ -24,7 +24,7 @@ takes the chain as inputs instead.
 
 from __future__ import annotations
 
-from typing import List, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -69,7 +69,7 @@ def farthest_point_sample(points: Tensor, npoint: int) -> Tensor:
 
 
 @torch.no_grad()
-def fps_index_chain(points: Tensor, npoints: Sequence[int] = FPS_NPOINTS) -> List[Tensor]:
+def fps_index_chain(points: Tensor, npoints: Sequence[int] = FPS_NPOINTS) -> list[Tensor]:
     """Index chain for the PointNet++ set-abstraction levels.
 
     ``chain[0]`` samples ``npoints[0]`` of the input points; ``chain[l]`` samples ``npoints[l]`` of
@@ -83,7 +83,7 @@ def fps_index_chain(points: Tensor, npoints: Sequence[int] = FPS_NPOINTS) -> Lis
         list of (B, npoints[l]) int64 tensors.
     """
     level_points = points.detach().to(torch.float32)
-    chain: List[Tensor] = []
+    chain: list[Tensor] = []
     for npoint in npoints:
         idx = farthest_point_sample(level_points, npoint)
         chain.append(idx)

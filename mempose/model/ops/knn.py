@@ -16,8 +16,6 @@ Conventions:
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -59,8 +57,8 @@ def pairwise_sq_dists(query: Tensor, ref: Tensor) -> Tensor:
 
 
 def knn(
-    query: Tensor, ref: Tensor, k: int, sq_dists: Optional[Tensor] = None
-) -> Tuple[Tensor, Tensor]:
+    query: Tensor, ref: Tensor, k: int, sq_dists: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """The k nearest reference points of every query point.
 
     Args:
@@ -82,7 +80,7 @@ def knn(
     return near_sq, idx
 
 
-def three_nn(query: Tensor, ref: Tensor) -> Tuple[Tensor, Tensor]:
+def three_nn(query: Tensor, ref: Tensor) -> tuple[Tensor, Tensor]:
     """The three nearest reference points of every query point.
 
     Args:
@@ -159,7 +157,7 @@ def pairwise_sq_dists_naive(query: Tensor, ref: Tensor) -> Tensor:
     return torch.from_numpy(out).to(query.device)
 
 
-def knn_naive(query: Tensor, ref: Tensor, k: int) -> Tuple[Tensor, Tensor]:
+def knn_naive(query: Tensor, ref: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """Plain-loop twin of :func:`knn`: ranks by (distance, index), so ties go to the lower index."""
     sq = pairwise_sq_dists_naive(query, ref).cpu().numpy()
     batch, num_queries, num_ref = sq.shape
@@ -174,7 +172,7 @@ def knn_naive(query: Tensor, ref: Tensor, k: int) -> Tuple[Tensor, Tensor]:
     return torch.from_numpy(near_sq).to(query.device), torch.from_numpy(idx).to(query.device)
 
 
-def three_nn_naive(query: Tensor, ref: Tensor) -> Tuple[Tensor, Tensor]:
+def three_nn_naive(query: Tensor, ref: Tensor) -> tuple[Tensor, Tensor]:
     """Plain-loop twin of :func:`three_nn`."""
     near_sq, idx = knn_naive(query, ref, 3)
     return near_sq.sqrt(), idx
