@@ -28,11 +28,12 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from mempose import __version__
+from mempose.errors import MemPoseError
 
 USAGE_EXIT_CODE = 2
 
 
-class UsageError(ValueError):
+class UsageError(ValueError, MemPoseError):
     """Bad command-line input: :func:`run_cli` prints it as one line and returns exit status 2."""
 
 

@@ -43,6 +43,8 @@ from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 
+from mempose.errors import MemPoseError
+
 __all__ = ["MAX_DATA_PICKLE_BYTES", "DataPickleError", "PickleScan", "load_data_pickle", "scan_data_pickle"]
 
 # A REAL275 results pickle (480x640 bool masks of ~10 detections) is about 3 MB, a label pickle a few
@@ -54,7 +56,7 @@ _DTYPE_KINDS = "biufcSUO"  # bool, int, uint, float, complex, bytes, str, object
 _LATIN1_NAMES = {"latin1", "latin-1", "latin_1", "iso-8859-1", "iso8859-1", "l1"}
 
 
-class DataPickleError(ValueError):
+class DataPickleError(ValueError, MemPoseError):
     """A data pickle was refused or could not be read; the message names the file and the reason.
 
     ``refused`` tells a refusal (``"<file>: refused to load the <what>: <reason>"``) from a file that

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from mempose.errors import MemPoseError
+
 __all__ = [
     "Detection",
     "DetectionError",
@@ -44,7 +46,7 @@ __all__ = [
 MAX_DETECTION_FILE_BYTES = 256 << 20  # a frame's detections; larger is not a segmenter's output
 
 
-class DetectionError(ValueError):
+class DetectionError(ValueError, MemPoseError):
     """A detections file cannot be used; the message names the file and the reason."""
 
 

@@ -47,6 +47,7 @@ from mempose.conventions import (
     nocs_category,
 )
 from mempose.data.detections import DetectionError, read_detections
+from mempose.errors import MemPoseError
 from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
 __all__ = [
@@ -83,7 +84,7 @@ UNPARSED_IMAGE_MAX_BYTES = 64 * 2**20  # decode a file whose header is not read 
 SMALL_FILE_MAX_BYTES = 16 * 2**20  # camera.json, labels, _meta.txt: kilobytes in practice
 
 
-class FrameError(ValueError):
+class FrameError(ValueError, MemPoseError):
     """A frame cannot be read; the message names the file and the reason."""
 
 

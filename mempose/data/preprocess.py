@@ -34,6 +34,7 @@ from mempose.conventions import (
     RGB_STD,
     Intrinsics,
 )
+from mempose.errors import MemPoseError
 
 __all__ = [
     "CAMERA25",
@@ -61,7 +62,7 @@ _NEAR_LIMIT = 1.0  # metres; 0.01 < z <= 1 is dilated with the 7x7 cross, 1 < z 
 _MED_LIMIT = 2.0
 
 
-class InstanceError(ValueError):
+class InstanceError(ValueError, MemPoseError):
     """One object instance cannot be turned into network inputs (too few points, bad box ...)."""
 
 

@@ -69,6 +69,7 @@ from mempose.data.shapes import (
     instance_seed,
     make_instance,
 )
+from mempose.errors import MemPoseError
 
 __all__ = [
     "INTRINSICS_PRESETS",
@@ -812,7 +813,7 @@ def render_scene_frames(
         yield renderer.render(best[1], camera, sensor_rng, noise=noise, hits=best[2])
 
 
-class SynthUsageError(ValueError):
+class SynthUsageError(ValueError, MemPoseError):
     """Bad arguments or an output folder mempose-synth must not write into (exit status 2)."""
 
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from mempose.conventions import NOCS_CATEGORIES, SYMMETRIC_CATEGORIES
+from mempose.errors import MemPoseError
 from mempose.eval.iou import IOU_VARIANTS, NUM_SYMMETRY_ROTATIONS, pairwise_iou_3d
 
 __all__ = [
@@ -88,7 +89,7 @@ OPTIONAL_KEYS = ("gt_handle_visibility", "pred_bboxes")
 _SYM_NONE, _SYM_Y, _SYM_FLIP = 0, 1, 2
 
 
-class ResultFormatError(ValueError):
+class ResultFormatError(ValueError, MemPoseError):
     """A result dict (or the file holding it) is unusable; the message names the source and key."""
 
 

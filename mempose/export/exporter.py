@@ -46,6 +46,7 @@ import torch
 import mempose
 from mempose.atomic import fsync_directory
 from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS, MEMORY_MODES
+from mempose.errors import MemPoseError
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
 from mempose.export.quantize import DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir, refusal_message
 from mempose.memory_bank import MemoryBank
@@ -82,7 +83,7 @@ MAX_MARKER_BYTES = 4096
 FOREIGN_NAMES_SHOWN = 3
 
 
-class ExportError(RuntimeError):
+class ExportError(RuntimeError, MemPoseError):
     """The export could not produce a valid model directory."""
 
 

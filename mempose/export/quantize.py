@@ -80,6 +80,7 @@ from typing import Any
 
 import numpy as np
 
+from mempose.errors import MemPoseError
 from mempose.runtime.manifest import MANIFEST_NAME, load_manifest, write_manifest
 
 QUANTIZED_GRAPHS: tuple[str, ...] = ("encoder",)
@@ -97,7 +98,7 @@ MIN_PASS_FRACTION = 0.95
 EXPORT_CHECK = {"allow_staging": True, "allow_unverified": True}
 
 
-class QuantizeError(RuntimeError):
+class QuantizeError(RuntimeError, MemPoseError):
     """A quantized graph is not a valid stand-in for its fp32 graph."""
 
 

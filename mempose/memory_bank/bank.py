@@ -57,6 +57,7 @@ from mempose.atomic import atomic_write
 
 # Re-exported: callers of the bank take its strategies, modes and Gumbel clip from here or conventions.
 from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES
+from mempose.errors import MemPoseError
 
 __all__ = [
     "FORMAT_VERSION",
@@ -79,7 +80,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 CategoryIndex = int | np.integer | np.ndarray | Sequence[int]
 
 
-class MemoryBankError(ValueError):
+class MemoryBankError(ValueError, MemPoseError):
     """A memory bank could not be loaded or built; the message names the file (if any) and why."""
 
     def __init__(self, reason: str, path: PathLike | None = None) -> None:

@@ -30,12 +30,13 @@ from typing import Any
 import torch
 
 from mempose.atomic import atomic_write
+from mempose.errors import MemPoseError
 
 CHECKPOINT_FORMAT = "mempose-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ValueError, MemPoseError):
     """A checkpoint file is missing, unreadable, or not a MemPose checkpoint we can read."""
 
 

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mempose.errors import MemPoseError
 from mempose.model.checkpoint import load_error_reason
 
 __all__ = [
@@ -50,7 +51,7 @@ DINOV2_VITS14_NUM_TENSORS = 175
 DINOV2_VITS14_NUM_PARAMS = 22_056_576
 
 
-class DinoV2LoadError(ValueError):
+class DinoV2LoadError(ValueError, MemPoseError):
     """A DINOv2 checkpoint file is missing, unreadable, or does not match the model layout."""
 
 

@@ -51,6 +51,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from mempose.errors import MemPoseError
 from mempose.model.checkpoint import load_error_reason
 
 __all__ = [
@@ -411,7 +412,7 @@ def _trunk_grid_size(image_size: int, strides: Sequence[int]) -> int:
 # ImageNet weights
 
 
-class ResNetLoadError(ValueError):
+class ResNetLoadError(ValueError, MemPoseError):
     """A ResNet-18 weight file is missing, unreadable, or does not match the trunk."""
 
 

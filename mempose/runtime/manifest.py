@@ -43,6 +43,7 @@ from typing import Any
 from mempose import conventions
 from mempose.atomic import atomic_write_bytes
 from mempose.conventions import MEMORY_MODES, MEMORY_STRATEGIES, RGB_MEAN, RGB_STD  # noqa: F401 (RGB_*: re-exported)
+from mempose.errors import MemPoseError
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "mempose-model"
@@ -69,7 +70,7 @@ MEMORY_READ_OUTPUTS = ("aug_feats",)
 POSE_HEAD_OUTPUTS = ("rotation", "translation", "size", "kpt_nocs")
 
 
-class ManifestError(ValueError):
+class ManifestError(ValueError, MemPoseError):
     """The model directory does not match its manifest (or has none)."""
 
 

@@ -50,6 +50,7 @@ from mempose.cli_common import (
     run_cli,
     threads_arg,
 )
+from mempose.errors import MemPoseError
 from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
 from mempose.model.config import PRESETS, MemPoseConfig, get_preset
 from mempose.model.losses import MemPoseLoss
@@ -144,7 +145,7 @@ def make_scheduler(optimizer: torch.optim.Optimizer, settings: TrainSettings) ->
     )
 
 
-class TrainUsageError(ValueError):
+class TrainUsageError(ValueError, MemPoseError):
     """Settings refused before any work (``mempose-train`` exits 2 with this one line)."""
 
 
