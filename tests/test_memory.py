@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_and_open
 
 from mempose.model.memory import CategoryMemory, gumbel_from_uniform
-from mempose.runtime.ort_env import open_session
 
 
 def small_memory(strategy: str = "merge", length: int = 3, dim: int = 2, cats: int = 2, **kw) -> CategoryMemory:
@@ -217,7 +217,7 @@ def test_gradients_reach_entry_mlp_through_merged_rows_only():
     assert not mem.bank.requires_grad and mem.bank.grad is None
 
 
-def test_read_seam_exports_to_onnx(tmp_path):
+def test_read_seam_exports_to_onnx():
     torch.manual_seed(5)
     mem = CategoryMemory(num_categories=6, length=96, feat_dim=32, entry_dim=32).eval()
 
@@ -230,11 +230,7 @@ def test_read_seam_exports_to_onnx(tmp_path):
             return self.m.read(global_feats, memory_rows)
 
     glob, rows = torch.randn(2, 96, 32), torch.randn(2, 96, 32)
-    path = tmp_path / "read.onnx"
-    torch.onnx.export(ReadSeam(mem), (glob, rows), str(path), dynamo=False, opset_version=17,
-                      input_names=["global_feats", "memory_rows"], output_names=["aug_feats"],
-                      dynamic_axes={"global_feats": {0: "B"}, "memory_rows": {0: "B"}, "aug_feats": {0: "B"}})
-    sess = open_session(str(path))
+    sess = export_and_open(ReadSeam(mem), (glob, rows), ["global_feats", "memory_rows"], ["aug_feats"])
     for b in (1, 3):
         g, r = torch.randn(b, 96, 32), torch.randn(b, 96, 32)
         (onnx_out,) = sess.run(None, {"global_feats": g.numpy(), "memory_rows": r.numpy()})
