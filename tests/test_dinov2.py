@@ -6,13 +6,12 @@ coordinate mapping); it shares no code with mempose.model.dinov2.
 """
 from __future__ import annotations
 
-import io
 import math
-import warnings
 
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_onnx
 from torch import nn
 
 from mempose.model.dinov2 import (
@@ -509,20 +508,7 @@ class _PrenormTokens(nn.Module):
 
 
 def _export(module: nn.Module, example: torch.Tensor) -> bytes:
-    buffer = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            (example,),
-            buffer,
-            dynamo=False,
-            opset_version=17,
-            input_names=["images"],
-            output_names=["tokens"],
-            dynamic_axes={"images": {0: "batch"}, "tokens": {0: "batch"}},
-        )
-    return buffer.getvalue()
+    return export_onnx(module, (example,), ["images"], ["tokens"])
 
 
 def test_onnx_export_baked_224_has_no_resize():
