@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import inspect
 import math
-import warnings
 
 import numpy as np
 import torch
+from onnx_helpers import export_and_open
 
 from mempose.model.keypoints import (
     HEATMAP_EPS,
@@ -15,7 +15,6 @@ from mempose.model.keypoints import (
     InstanceAdaptiveKeypointDetector,
     cosine_heatmap,
 )
-from mempose.runtime.ort_env import open_session
 
 # A CPU-sized preset for the behavioural tests; ONNX tests use the AG-Pose sizes.
 SMALL = dict(d_model=32, num_keypoints=8, num_blocks=2, num_heads=4, ffn_dim=48)
@@ -276,40 +275,19 @@ def test_detector_gradients_reach_every_parameter():
 # ----------------------------------------------------------------------------- ONNX
 
 
-def _export(module: torch.nn.Module, args: tuple, input_names, output_names, path) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            args,
-            str(path),
-            dynamo=False,
-            opset_version=17,
-            input_names=list(input_names),
-            output_names=list(output_names),
-            dynamic_axes={name: {0: "batch"} for name in (*input_names, *output_names)},
-        )
-
-
-def _ort_session(path):
-    return open_session(str(path))
-
-
 def _realistic_point_feats(batch: int, num_points: int, d_model: int, gen: torch.Generator) -> torch.Tensor:
     # Post-ReLU-like, correlated features so that the heatmap is far from uniform.
     base = torch.randn(batch, 1, d_model, generator=gen)
     return torch.relu(base + torch.randn(batch, num_points, d_model, generator=gen))
 
 
-def test_attn_block_onnx_parity(tmp_path):
+def test_attn_block_onnx_parity():
     torch.manual_seed(9)
     block = AttnBlock().eval()
     gen = torch.Generator().manual_seed(9)
     queries = torch.randn(2, 96, 256, generator=gen)
     point_feats = _realistic_point_feats(2, 1024, 256, gen)
-    path = tmp_path / "attn_block.onnx"
-    _export(block, (queries, point_feats), ["queries", "point_feats"], ["refined"], path)
-    session = _ort_session(path)
+    session = export_and_open(block, (queries, point_feats), ["queries", "point_feats"], ["refined"])
     for batch in (1, 2):
         with torch.no_grad():
             ref = block(queries[:batch], point_feats[:batch]).numpy()
@@ -318,16 +296,14 @@ def test_attn_block_onnx_parity(tmp_path):
         np.testing.assert_allclose(got, ref, atol=1e-4)
 
 
-def test_detector_onnx_parity(tmp_path):
+def test_detector_onnx_parity():
     torch.manual_seed(10)
     model = InstanceAdaptiveKeypointDetector().eval()
     gen = torch.Generator().manual_seed(10)
     point_feats = _realistic_point_feats(2, 1024, 256, gen)
     points = 0.05 * torch.randn(2, 1024, 3, generator=gen)
-    path = tmp_path / "iakd.onnx"
     outputs = ["keypoints", "kpt_feats", "heatmap"]
-    _export(model, (point_feats, points), ["point_feats", "points"], outputs, path)
-    session = _ort_session(path)
+    session = export_and_open(model, (point_feats, points), ["point_feats", "points"], outputs)
     for batch in (1, 2):
         with torch.no_grad():
             refs = model(point_feats[:batch], points[:batch])
