@@ -1,10 +1,10 @@
 """Ball query and gather/group: hand-made answers, naive twins, ONNX parity."""
 
-import io
 
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_and_open
 
 from mempose.model.ops.ball_query import ball_query, ball_query_naive
 from mempose.model.ops.group import (
@@ -14,7 +14,6 @@ from mempose.model.ops.group import (
     group_points_naive,
 )
 from mempose.model.ops.knn import pairwise_sq_dists
-from mempose.runtime.ort_env import open_session
 
 
 def _line(xs):
@@ -123,13 +122,7 @@ def test_onnx_export_matches_torch():
     centre_idx = torch.stack([torch.randperm(1024)[:512].sort().values for _ in range(2)])
     module = _QueryAndGroup()
     names = ["points", "centre_idx", "small", "large", "grouped"]
-    buf = io.BytesIO()
-    torch.onnx.export(
-        module, (points[:1], centre_idx[:1]), buf, dynamo=False, opset_version=17,
-        input_names=names[:2], output_names=names[2:],
-        dynamic_axes={n: {0: "batch"} for n in names},
-    )
-    session = open_session(buf.getvalue())
+    session = export_and_open(module, (points[:1], centre_idx[:1]), names[:2], names[2:])
     for batch in (1, 2):
         feeds = {"points": points[:batch].numpy(), "centre_idx": centre_idx[:batch].numpy()}
         outs = session.run(None, feeds)
