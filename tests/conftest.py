@@ -1,5 +1,5 @@
 """Fixtures shared by the test files: an exported tiny model directory with a full memory bank, and
-rendered frames in the NOCS layout (both session-scoped: built once per test run)."""
+rendered frames in the NOCS layout (both session-scoped: built once per test run); one torch thread."""
 from __future__ import annotations
 
 import pytest
@@ -43,3 +43,19 @@ def rendered_frames(tmp_path_factory):
     assert synth_main(["--out", str(root), "--frames", "4", "--seed", "5", "--split", "test",
                        "--frames-per-scene", "2", "--no-progress"]) == 0
     return root
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch intra-op thread for a module of many small ops, restored afterwards.
+
+    On the shared 2-core machine a second OpenMP thread that loses its core stalls every parallel op
+    at the barrier (up to 100x slower for small modules); one thread is faster overall. A module opts in
+    with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
+    """
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -1,11 +1,11 @@
 """PointNet2MSG: spec widths, FPS-chain equivalence, permutations, ONNX parity, training step."""
 
-import io
 
 import numpy as np
 import onnx
 import pytest
 import torch
+from onnx_helpers import export_onnx
 
 from mempose.model.pointnet2 import PointNet2MSG
 from mempose.runtime.fps import fps_index_chain as numpy_fps_chain
@@ -44,14 +44,7 @@ NARROW_PRESET = dict(
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """The 2 cores are shared: a second intra-op thread that gets descheduled stalls every
-    parallel op, making this module several times slower. Restored afterwards."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -158,17 +151,12 @@ def test_bad_configs_raise():
 def test_onnx_export_matches_torch(model, cloud_and_output):
     pts, chain, expected = cloud_and_output
     names = ["points", "fps_idx0", "fps_idx1", "fps_idx2", "fps_idx3"]
-    buf = io.BytesIO()
-    torch.onnx.export(
-        model, (torch.from_numpy(pts[:1]), tuple(idx[:1] for idx in chain)), buf, dynamo=False,
-        opset_version=17, input_names=names, output_names=["point_feats"],
-        dynamic_axes={n: {0: "batch"} for n in names + ["point_feats"]},
-    )
-    graph = onnx.load_from_string(buf.getvalue()).graph
+    blob = export_onnx(model, (torch.from_numpy(pts[:1]), tuple(idx[:1] for idx in chain)), names, ["point_feats"])
+    graph = onnx.load_from_string(blob).graph
     assert [i.name for i in graph.input] == names
     assert {node.domain for node in graph.node} <= {"", "ai.onnx"}, "no custom ops"
     assert not {"Loop", "If"} & {node.op_type for node in graph.node}
-    session = open_session(buf.getvalue())
+    session = open_session(blob)
     for batch in (1, 2):
         feeds = {"points": pts[:batch]}
         feeds.update({n: idx[:batch].numpy() for n, idx in zip(names[1:], chain)})
