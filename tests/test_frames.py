@@ -258,71 +258,73 @@ def test_ambiguous_segmentation_stem(tmp_path):
 
 
 # ----------------------------------------------------------------------------- FrameError cases
-def test_missing_depth_file(tmp_path):
-    write_nocs_frame(tmp_path, "0000")
-    (tmp_path / "0000_depth.png").unlink()
-    with pytest.raises(FrameError, match=r"0000_depth\.png: missing depth file"):
-        read_nocs_frame(tmp_path, "0000")
+def _unlink_depth(root):
+    (root / "0000_depth.png").unlink()
 
 
-@pytest.mark.parametrize("payload", [b"", b"\x89PNG\r\n\x1a\n garbage that is not a png"])
-def test_corrupt_png(tmp_path, payload):
-    write_nocs_frame(tmp_path, "0000")
-    (tmp_path / "0000_color.png").write_bytes(payload)
-    with pytest.raises(FrameError, match=r"0000_color\.png: cannot decode the colour image"):
-        read_nocs_frame(tmp_path, "0000")
+def _colour_bytes(payload):
+    def write(root):
+        (root / "0000_color.png").write_bytes(payload)
+    return write
 
 
-def test_truncated_png(tmp_path):
-    write_nocs_frame(tmp_path, "0000")
-    data = (tmp_path / "0000_mask.png").read_bytes()
-    (tmp_path / "0000_mask.png").write_bytes(data[: len(data) // 3])
-    with pytest.raises(FrameError, match=r"0000_mask\.png"):
-        read_nocs_frame(tmp_path, "0000")
+def _truncate_mask(root):
+    data = (root / "0000_mask.png").read_bytes()
+    (root / "0000_mask.png").write_bytes(data[: len(data) // 3])
 
 
-def test_mismatched_sizes(tmp_path):
-    write_nocs_frame(tmp_path, "0000")
-    cv2.imwrite(str(tmp_path / "0000_depth.png"), np.full((240, 320), 900, dtype=np.uint16))
-    with pytest.raises(FrameError, match=r"mismatching sizes.*0000_color\.png 480x640.*0000_depth\.png 240x320"):
-        read_nocs_frame(tmp_path, "0000")
+def _small_depth(root):
+    cv2.imwrite(str(root / "0000_depth.png"), np.full((240, 320), 900, dtype=np.uint16))
 
 
-def test_unknown_category_in_label_and_meta(tmp_path):
-    write_nocs_frame(tmp_path, "0000", class_ids=(1, 9))
-    with pytest.raises(FrameError, match=r"unknown category id 9 \(known NOCS class ids: 1 bottle, 2 bowl, 3 camera"):
-        read_nocs_frame(tmp_path, "0000")
-    write_nocs_frame(tmp_path, "0001", label=False, meta="1 7 x\n")
-    with pytest.raises(FrameError, match=r"0001_meta\.txt: unknown category id 7.*6 mug"):
-        read_nocs_frame(tmp_path, "0001")
+def _uint8_depth(root):
+    cv2.imwrite(str(root / "0000_depth.png"), np.full((H, W), 90, dtype=np.uint8))
 
 
-def test_all_zero_depth(tmp_path):
-    write_nocs_frame(tmp_path, "0000", depth_mm=np.zeros((H, W), dtype=np.uint16))
-    with pytest.raises(FrameError, match="depth is zero everywhere"):
-        read_nocs_frame(tmp_path, "0000")
+def _label_bytes(root):
+    (root / "0000_label.pkl").write_bytes(b"not a pickle")
 
 
-def test_wrong_depth_dtype(tmp_path):
-    write_nocs_frame(tmp_path, "0000")
-    cv2.imwrite(str(tmp_path / "0000_depth.png"), np.full((H, W), 90, dtype=np.uint8))
-    with pytest.raises(FrameError, match=r"0000_depth\.png: depth must be uint16.*dtype uint8"):
-        read_nocs_frame(tmp_path, "0000")
-
-
-def test_no_instance_source_and_corrupt_label(tmp_path):
-    write_nocs_frame(tmp_path, "0000", label=False)
-    with pytest.raises(FrameError, match="no instances"):
-        read_nocs_frame(tmp_path, "0000")
-    (tmp_path / "0000_label.pkl").write_bytes(b"not a pickle")
-    with pytest.raises(FrameError, match=r"0000_label\.pkl: cannot unpickle"):
-        read_nocs_frame(tmp_path, "0000")
+def _label_of_different_lengths(root):
     bad = _label()
     bad["scales"] = np.array([0.2])
-    with open(tmp_path / "0000_label.pkl", "wb") as handle:
+    with open(root / "0000_label.pkl", "wb") as handle:
         pickle.dump(bad, handle)
-    with pytest.raises(FrameError, match="different lengths"):
-        read_nocs_frame(tmp_path, "0000")
+
+
+def _no_change(root):
+    pass
+
+
+# Each case: the frame's name, write_nocs_frame's options, a change to its files, the error it must raise.
+BAD_NOCS_FRAMES = {
+    "missing-depth": ("0000", {}, _unlink_depth, r"0000_depth\.png: missing depth file"),
+    "empty-png": ("0000", {}, _colour_bytes(b""), r"0000_color\.png: cannot decode the colour image"),
+    "garbage-png": ("0000", {}, _colour_bytes(b"\x89PNG\r\n\x1a\n garbage that is not a png"),
+                    r"0000_color\.png: cannot decode the colour image"),
+    "truncated-png": ("0000", {}, _truncate_mask, r"0000_mask\.png"),
+    "mismatched-sizes": ("0000", {}, _small_depth,
+                         r"mismatching sizes.*0000_color\.png 480x640.*0000_depth\.png 240x320"),
+    "unknown-category-in-label": ("0000", {"class_ids": (1, 9)}, _no_change,
+                                  r"unknown category id 9 \(known NOCS class ids: 1 bottle, 2 bowl, 3 camera"),
+    "unknown-category-in-meta": ("0001", {"label": False, "meta": "1 7 x\n"}, _no_change,
+                                 r"0001_meta\.txt: unknown category id 7.*6 mug"),
+    "all-zero-depth": ("0000", {"depth_mm": np.zeros((H, W), dtype=np.uint16)}, _no_change,
+                       "depth is zero everywhere"),
+    "wrong-depth-dtype": ("0000", {}, _uint8_depth, r"0000_depth\.png: depth must be uint16.*dtype uint8"),
+    "no-instance-source": ("0000", {"label": False}, _no_change, "no instances"),
+    "corrupt-label": ("0000", {"label": False}, _label_bytes, r"0000_label\.pkl: cannot unpickle"),
+    "label-of-different-lengths": ("0000", {"label": False}, _label_of_different_lengths, "different lengths"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_NOCS_FRAMES)
+def test_bad_nocs_frame_raises_frame_error(tmp_path, case):
+    name, options, change, pattern = BAD_NOCS_FRAMES[case]
+    write_nocs_frame(tmp_path, name, **options)
+    change(tmp_path)
+    with pytest.raises(FrameError, match=pattern):
+        read_nocs_frame(tmp_path, name)
 
 
 # ---------------------------------------------------------------------------------- simple layout
