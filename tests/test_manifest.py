@@ -16,13 +16,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 from fsguard import assert_unchanged, snapshot
 from onnx import TensorProto, helper, save
 
-from mempose.export.exporter import export_model
-from mempose.model.config import get_preset
-from mempose.model.network import MemPose
 from mempose.runtime.manifest import (
     MANIFEST_NAME,
     MAX_MANIFEST_BYTES,
@@ -34,22 +30,11 @@ from mempose.runtime.manifest import (
 from mempose.runtime.session import PoseSession
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory) -> Path:
-    """A tiny model directory, exported and verified against torch (status complete)."""
-    root = tmp_path_factory.mktemp("manifest")
-    torch.manual_seed(0)
-    MemPose(get_preset("tiny")).save_checkpoint(root / "tiny.pt")
-    report = export_model(root / "tiny.pt", root / "model", verify=True, verify_frames=1, log=lambda _: None)
-    assert report.verified
-    return report.out_dir
-
-
 @pytest.fixture
-def model_dir(exported, tmp_path) -> Path:
-    """A private copy of the exported directory (hard links: every write below replaces a file)."""
+def model_dir(tiny_model_dir, tmp_path) -> Path:
+    """A private copy of the shared exported directory (hard links: every write below replaces a file)."""
     target = tmp_path / "model"
-    shutil.copytree(exported, target, copy_function=os.link)
+    shutil.copytree(tiny_model_dir, target, copy_function=os.link)
     return target
 
 
