@@ -23,11 +23,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 
 __all__ = [
+    "BACKENDS",
+    "Backend",
     "CAMERA25_INTRINSICS",
     "DEFAULT_DEPTH_SCALE",
     "DEFAULT_IMAGE_SIZE",
@@ -43,6 +45,8 @@ __all__ = [
     "MemoryStrategy",
     "NOCS_CATEGORIES",
     "NOCS_CLASS_IDS",
+    "PRECISIONS",
+    "Precision",
     "REAL275_INTRINSICS",
     "RGB_MEAN",
     "RGB_STD",
@@ -88,11 +92,19 @@ DEFAULT_DEPTH_SCALE = 0.001  # metres per unit of a uint16 depth PNG (millimetre
 FPS_NPOINTS: tuple[int, ...] = (512, 256, 128, 64)
 
 # ------------------------------------------------------------------------------------------ memory
-MemoryMode = Literal["frozen", "update"]
-MEMORY_MODES: tuple[str, ...] = ("frozen", "update")  # frozen: the paper's inference protocol
+# Each tuple is its Literal's values (one list to edit): the tuples check arguments at run time.
+MemoryMode = Literal["frozen", "update"]  # frozen: the paper's inference protocol
+MEMORY_MODES: tuple[str, ...] = get_args(MemoryMode)
 MemoryStrategy = Literal["merge", "merge_gumbel", "merge_topk", "fifo"]
-MEMORY_STRATEGIES: tuple[str, ...] = ("merge", "merge_gumbel", "merge_topk", "fifo")
+MEMORY_STRATEGIES: tuple[str, ...] = get_args(MemoryStrategy)
 GUMBEL_EPS = 1e-12  # uniforms are clamped to [eps, 1 - eps] before -log(-log(u))
+
+# ------------------------------------------------------------------------------------------ runtime
+# How PoseSession runs the graphs: the engine, and the weights' number format (bf16: OpenVINO only).
+Backend = Literal["onnxruntime", "openvino"]
+BACKENDS: tuple[str, ...] = get_args(Backend)
+Precision = Literal["fp32", "int8", "bf16"]
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 
 # -------------------------------------------------------------------------------------- intrinsics

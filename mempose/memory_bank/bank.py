@@ -56,7 +56,7 @@ import numpy as np
 from mempose.atomic import atomic_write
 
 # Re-exported: callers of the bank take its strategies, modes and Gumbel clip from here or conventions.
-from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES
+from mempose.conventions import GUMBEL_EPS, MEMORY_MODES, MEMORY_STRATEGIES, MemoryMode, MemoryStrategy
 from mempose.errors import MemPoseError
 
 __all__ = [
@@ -113,7 +113,7 @@ def cosine_to_rows(entry: np.ndarray, rows: np.ndarray) -> np.ndarray:
 def choose_update_slot(
     similarity: np.ndarray,
     noise_row: np.ndarray,
-    strategy: str,
+    strategy: MemoryStrategy,
     gumbel_scale: float = 0.1,
     topk: int = 4,
 ) -> int:
@@ -182,11 +182,11 @@ class MemoryBank:
         bank: np.ndarray,
         fill: np.ndarray,
         fifo_ptr: np.ndarray,
-        strategy: str = "merge_gumbel",
+        strategy: MemoryStrategy = "merge_gumbel",
         gumbel_scale: float = 0.1,
         topk: int = 4,
         categories: Sequence[str] | None = None,
-        mode: str = "frozen",
+        mode: MemoryMode = "frozen",
         seed: int | None = None,
     ) -> None:
         bank_arr = np.asarray(bank)
@@ -242,11 +242,11 @@ class MemoryBank:
         state: Mapping[str, Any],
         prefix: str = "memory.",
         *,
-        strategy: str,
+        strategy: MemoryStrategy,
         gumbel_scale: float = 0.1,
         topk: int = 4,
         categories: Sequence[str] | None = None,
-        mode: str = "frozen",
+        mode: MemoryMode = "frozen",
         seed: int | None = None,
     ) -> MemoryBank:
         """Build a bank from the NumPy arrays of a torch state dict (``{k: v.numpy()}``).
@@ -298,12 +298,12 @@ class MemoryBank:
         return tuple(self._bank.shape)  # type: ignore[return-value]
 
     @property
-    def mode(self) -> str:
+    def mode(self) -> MemoryMode:
         """``frozen`` (``step`` never changes the bank) or ``update`` (``step`` updates, then reads)."""
         return self._mode
 
     @mode.setter
-    def mode(self, value: str) -> None:
+    def mode(self, value: MemoryMode) -> None:
         self._mode = _check_choice("memory mode", value, MEMORY_MODES)
 
     def warm(self) -> np.ndarray:
@@ -450,7 +450,7 @@ class MemoryBank:
         expected_shape: tuple[int, int, int] | None = None,
         expected_categories: Sequence[str] | None = None,
         *,
-        mode: str = "frozen",
+        mode: MemoryMode = "frozen",
         seed: int | None = None,
     ) -> MemoryBank:
         """Read a bank written by :meth:`save`, verifying everything; failures raise MemoryBankError.

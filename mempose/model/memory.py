@@ -71,7 +71,7 @@ def cosine_to_rows(entry: Tensor, rows: Tensor) -> Tensor:
 def choose_update_slot(
     similarity: Tensor,
     noise_row: Tensor,
-    strategy: str,
+    strategy: MemoryStrategy,
     gumbel_scale: float,
     topk: int,
 ) -> int:

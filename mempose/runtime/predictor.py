@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mempose.conventions import Intrinsics, MemoryMode
+from mempose.conventions import Backend, Intrinsics, MemoryMode, Precision
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
@@ -129,8 +129,8 @@ class Predictor:
         self,
         model_dir: str | os.PathLike,
         memory: MemoryMode = "frozen",
-        precision: str = "fp32",
-        backend: str = "onnxruntime",
+        precision: Precision = "fp32",
+        backend: Backend = "onnxruntime",
         threads: int | None = None,
         max_batch: int | None = DEFAULT_MAX_BATCH,
         memory_bank: str | os.PathLike | None = None,
@@ -172,7 +172,7 @@ class Predictor:
 
     # ------------------------------------------------------------------------------------ memory
     @property
-    def memory(self) -> str:
+    def memory(self) -> MemoryMode:
         return self.session.memory_mode
 
     def _load_bank(self, path: Path) -> None:

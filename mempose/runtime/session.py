@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from mempose.conventions import MEMORY_MODES
+from mempose.conventions import BACKENDS, MEMORY_MODES, PRECISIONS, Backend, MemoryMode, Precision
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import (
@@ -66,12 +66,10 @@ from mempose.runtime.openvino_backend import (
 )
 from mempose.runtime.ort_env import open_session
 
-BACKENDS = ("onnxruntime", "openvino")
-PRECISIONS = ("fp32", "int8", "bf16")
 DEFAULT_MAX_BATCH = 8  # objects per graph run: the fastest and among the leanest (module doc's table)
 
 
-def check_precision_backend(precision: str, backend: str) -> None:
+def check_precision_backend(precision: Precision, backend: Backend) -> None:
     """Raise ValueError for a precision the backend cannot run (bf16: OpenVINO only)."""
     if precision == "bf16" and backend != "openvino":
         raise ValueError("precision 'bf16' needs backend 'openvino' (onnxruntime's CPU provider has no "
@@ -131,12 +129,12 @@ class PoseSession:
     def __init__(
         self,
         model_dir: str | os.PathLike,
-        memory_mode: str = "frozen",
+        memory_mode: MemoryMode = "frozen",
         threads: int | None = None,
         check_hashes: bool = True,
         seed: int | None = 0,
-        backend: str = "onnxruntime",
-        precision: str = "fp32",
+        backend: Backend = "onnxruntime",
+        precision: Precision = "fp32",
         allow_unverified: bool = False,
         allow_staging: bool = False,
         max_batch: int | None = DEFAULT_MAX_BATCH,
@@ -200,7 +198,7 @@ class PoseSession:
                                 f"(needed for precision 'bf16'); re-export the model with this mempose")
         return name
 
-    def _graph_files(self, precision: str) -> dict[str, str]:
+    def _graph_files(self, precision: Precision) -> dict[str, str]:
         """File of each graph for ``precision``; int8 falls back to fp32 for graphs left unquantized."""
         files = {name: self.manifest.graph(name).file for name in GRAPH_NAMES}
         if precision == "int8":
