@@ -12,11 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from mempose.data.synth import main as synth_main
 from mempose.export.exporter import export_model, random_valid_inputs
-from mempose.model.config import get_preset
 from mempose.model.network import MemPose
 from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.run import main as run_main
@@ -27,17 +25,9 @@ POSE_FIELDS = ("rotation", "translation", "size", "kpt_nocs", "keypoints")
 
 
 @pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    """A tiny model directory whose bank is full for every category, so memory_read runs."""
-    root = tmp_path_factory.mktemp("ov_tiny")
-    torch.manual_seed(0)
-    model = MemPose(get_preset("tiny"))
-    mem = model.memory
-    with torch.no_grad():
-        mem.bank.copy_(torch.nn.functional.layer_norm(torch.randn(mem.bank.shape), (mem.entry_dim,)))
-        mem.fill.fill_(mem.length)
-    model.save_checkpoint(root / "tiny.pt")
-    return model.eval(), export_model(root / "tiny.pt", verify=True, verify_frames=1, log=lambda _: None).out_dir
+def tiny_dir(tiny_checkpoint, tiny_model_dir):
+    """The shared tiny model (its bank full for every category, so memory_read runs) and its directory."""
+    return MemPose.from_checkpoint(tiny_checkpoint), tiny_model_dir
 
 
 @pytest.fixture(scope="module")
