@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_and_open
 
 import mempose.memory_bank.bank as bank_module
 from mempose.memory_bank import (
@@ -26,7 +27,6 @@ from mempose.memory_bank import (
     gumbel_from_uniform,
 )
 from mempose.model.memory import CategoryMemory
-from mempose.runtime.ort_env import open_session
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -219,7 +219,7 @@ def test_from_torch_state_then_continue_in_parity():
         MemoryBank.from_torch_state(bad, strategy="merge")
 
 
-def test_step_matches_torch_forward_with_onnx_read(tmp_path):
+def test_step_matches_torch_forward_with_onnx_read():
     """Runtime path (NumPy step + exported read + warm mask) equals the torch forward, both modes."""
     torch.manual_seed(13)
     K, L, C, M = 3, 6, 16, 5
@@ -233,11 +233,8 @@ def test_step_matches_torch_forward_with_onnx_read(tmp_path):
         def forward(self, global_feats, memory_rows):
             return self.m.read(global_feats, memory_rows)
 
-    path = tmp_path / "read.onnx"
-    torch.onnx.export(ReadSeam(mem), (torch.randn(2, M, C), torch.randn(2, L, C)), str(path), dynamo=False,
-                      opset_version=17, input_names=["global_feats", "memory_rows"], output_names=["aug_feats"],
-                      dynamic_axes={"global_feats": {0: "B"}, "memory_rows": {0: "B"}, "aug_feats": {0: "B"}})
-    sess = open_session(str(path))
+    sess = export_and_open(ReadSeam(mem), (torch.randn(2, M, C), torch.randn(2, L, C)),
+                           ["global_feats", "memory_rows"], ["aug_feats"])
     mem.eval()  # export restores the wrapper's (training) mode on every submodule
 
     mem.set_inference_mode("update")
@@ -516,24 +513,36 @@ def test_load_missing_file(tmp_path):
     expect_error(tmp_path, "not a regular file")
 
 
-def test_load_truncated_file(tmp_path):
+@pytest.mark.parametrize("cut", [lambda size: size // 2, lambda size: 10, lambda size: 0],
+                         ids=["half", "10-bytes", "empty"])
+def test_load_truncated_file(tmp_path, cut):
     _, path = saved_bank(tmp_path)
     data = path.read_bytes()
-    for cut in (len(data) // 2, 10, 0):
-        path.write_bytes(data[:cut])
-        expect_error(path, "truncated or corrupt")
+    path.write_bytes(data[:cut(len(data))])
+    expect_error(path, "truncated or corrupt")
 
 
-def test_load_not_an_npz(tmp_path):
-    text = tmp_path / "bank.npz"
-    text.write_text("hello, not an archive")
-    expect_error(text, "not a readable npz")
-    single = tmp_path / "single.npy"
-    np.save(single, np.zeros(3))
-    expect_error(single, "not an npz archive")
-    other = tmp_path / "other.npz"
-    np.savez(other, bank=np.zeros((1, 1, 1), np.float32))
-    expect_error(other, "no array 'fill'")
+def _write_text(path):
+    path.write_text("hello, not an archive")
+
+
+def _write_npy(path):
+    np.save(path, np.zeros(3))
+
+
+def _write_npz_without_fill(path):
+    np.savez(path, bank=np.zeros((1, 1, 1), np.float32))
+
+
+@pytest.mark.parametrize("name, write, fragment", [
+    ("bank.npz", _write_text, "not a readable npz"),
+    ("single.npy", _write_npy, "not an npz archive"),
+    ("other.npz", _write_npz_without_fill, "no array 'fill'"),
+], ids=["text", "npy", "no-fill"])
+def test_load_not_an_npz(tmp_path, name, write, fragment):
+    path = tmp_path / name
+    write(path)
+    expect_error(path, fragment)
 
 
 def test_load_flipped_byte_is_caught(tmp_path):
@@ -555,33 +564,36 @@ def rewrite(path, meta_changes=None, **array_changes):
     np.savez(path, **arrays)
 
 
-def test_load_checksum_mismatch(tmp_path):
-    bank, path = saved_bank(tmp_path)
-    tampered = bank.state()["bank"]
+def _flipped_bank_bit(state):
+    tampered = state["bank"]
     tampered.view(np.uint32)[1, 2, 3] ^= 1  # one flipped bit, same dtype and shape
-    rewrite(path, bank=tampered)
-    expect_error(path, "checksum mismatch")
+    return {}, {"bank": tampered}
 
 
-def test_load_bad_contents(tmp_path):
-    bank, path = saved_bank(tmp_path)
-    state = bank.state()
-    rewrite(path, {"format_version": 2})
-    expect_error(path, "format version 2")
-    bank.save(path)
-    rewrite(path, fill=state["fill"].astype(np.int32))
-    expect_error(path, "fill is int32")
-    bank.save(path)
-    rewrite(path, {"shape": [3, 5, 5]})
-    expect_error(path, "does not match its metadata shape")
+def _fill_out_of_range(state):
     bad_fill = state["fill"].copy()
     bad_fill[0] = 6
-    bank.save(path)
-    rewrite(path, {"sha256": bank_checksum(state["bank"], bad_fill, state["fifo_ptr"])}, fill=bad_fill)
-    expect_error(path, "fill", "outside [0, L=5]")
-    bank.save(path)
-    rewrite(path, {"strategy": "lru"})
-    expect_error(path, "invalid contents", "lru")
+    return {"sha256": bank_checksum(state["bank"], bad_fill, state["fifo_ptr"])}, {"fill": bad_fill}
+
+
+# Each case rewrites a fresh archive: (state -> (metadata changes, array changes)), message fragments.
+TAMPERED_CONTENTS = {
+    "checksum": (_flipped_bank_bit, ("checksum mismatch",)),
+    "format-version": (lambda state: ({"format_version": 2}, {}), ("format version 2",)),
+    "fill-dtype": (lambda state: ({}, {"fill": state["fill"].astype(np.int32)}), ("fill is int32",)),
+    "shape": (lambda state: ({"shape": [3, 5, 5]}, {}), ("does not match its metadata shape",)),
+    "fill-range": (_fill_out_of_range, ("fill", "outside [0, L=5]")),
+    "strategy": (lambda state: ({"strategy": "lru"}, {}), ("invalid contents", "lru")),
+}
+
+
+@pytest.mark.parametrize("case", TAMPERED_CONTENTS)
+def test_load_bad_contents(tmp_path, case):
+    tamper, fragments = TAMPERED_CONTENTS[case]
+    bank, path = saved_bank(tmp_path)
+    meta_changes, array_changes = tamper(bank.state())
+    rewrite(path, meta_changes, **array_changes)
+    expect_error(path, *fragments)
 
 
 def test_load_wrong_expected_shape(tmp_path):
