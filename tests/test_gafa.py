@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from onnx_helpers import export_and_open
 
 from mempose.model.gafa import (
     COSINE_EPS,
@@ -18,7 +18,6 @@ from mempose.model.gafa import (
     _gather_rows,
     _knn_indices,
 )
-from mempose.runtime.ort_env import open_session
 
 
 def _randomise_bn_stats(module: nn.Module, seed: int) -> None:
@@ -243,21 +242,9 @@ def test_gradients_reach_every_parameter_and_keypoints():
 # ----------------------------------------------------------------------------- ONNX
 
 
-def _export_and_check(module: nn.Module, inputs, path) -> None:
+def _export_and_check(module: nn.Module, inputs) -> None:
     names = ["kpt_feats", "keypoints", "point_feats", "points"]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            tuple(inputs),
-            str(path),
-            dynamo=False,
-            opset_version=17,
-            input_names=names,
-            output_names=["out_feats"],
-            dynamic_axes={name: {0: "batch"} for name in (*names, "out_feats")},
-        )
-    session = open_session(str(path))
+    session = export_and_open(module, tuple(inputs), names, ["out_feats"])
     for batch in (1, 2):
         sliced = [t[:batch] for t in inputs]
         with torch.no_grad():
@@ -267,15 +254,15 @@ def _export_and_check(module: nn.Module, inputs, path) -> None:
         np.testing.assert_allclose(got, ref, atol=1e-4)
 
 
-def test_gafa_block_onnx_parity(tmp_path):
+def test_gafa_block_onnx_parity():
     torch.manual_seed(7)
     block = GAFABlock().eval()
     _randomise_bn_stats(block, seed=7)
-    _export_and_check(block, _inputs(2, 96, 1024, 256, seed=7), tmp_path / "gafa_block.onnx")
+    _export_and_check(block, _inputs(2, 96, 1024, 256, seed=7))
 
 
-def test_gafa_onnx_parity(tmp_path):
+def test_gafa_onnx_parity():
     torch.manual_seed(8)
     gafa = GeometricAwareFeatureAggregation().eval()
     _randomise_bn_stats(gafa, seed=8)
-    _export_and_check(gafa, _inputs(2, 96, 1024, 256, seed=8), tmp_path / "gafa.onnx")
+    _export_and_check(gafa, _inputs(2, 96, 1024, 256, seed=8))
