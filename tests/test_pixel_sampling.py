@@ -1,14 +1,13 @@
 """Sampling a coarse grid at chosen pixels == bilinear upsample (align_corners=False) + gather."""
 from __future__ import annotations
 
-import io
 import math
-import warnings
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from onnx_helpers import export_onnx
 
 from mempose.model.pixel_sampling import (
     GridPixelSampler,
@@ -205,22 +204,11 @@ def test_onnx_export_parity(grid_hw):
     
     sampler = GridPixelSampler(grid_hw, IMAGE).eval()
     cells = grid_hw[0] * grid_hw[1]
-    buffer = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            sampler,
-            (torch.randn(1, cells, 384), _choose(1, 1024)),
-            buffer,
-            dynamo=False,
-            opset_version=17,
-            input_names=["grid_feats", "choose_idx"],
-            output_names=["pixel_feats"],
-            dynamic_axes={name: {0: "batch"} for name in ("grid_feats", "choose_idx", "pixel_feats")},
-        )
-    ops = {node.op_type for node in onnx.load_from_string(buffer.getvalue()).graph.node}
+    blob = export_onnx(sampler, (torch.randn(1, cells, 384), _choose(1, 1024)), ["grid_feats", "choose_idx"],
+                       ["pixel_feats"])
+    ops = {node.op_type for node in onnx.load_from_string(blob).graph.node}
     assert not ops & {"Resize", "GridSample", "Upsample"}
-    session = open_session(buffer.getvalue())
+    session = open_session(blob)
     for batch in (1, 2, 3):
         grid = torch.randn(batch, cells, 384, generator=torch.Generator().manual_seed(batch))
         choose = _choose(batch, 1024, seed=10 + batch)
