@@ -101,25 +101,22 @@ def test_mempose_run_backend_openvino_matches_onnxruntime(tiny_dir, tmp_path):
             np.testing.assert_allclose(got[key], want[key], atol=1e-4, rtol=0, err_msg=key)
 
 
-def _run_on_one_frame(model_dir, tmp_path, *options: str) -> int:
-    """mempose-run on one real rendered frame (so that the options are what fails) -> exit status."""
-    frames = tmp_path / "frames"
-    assert synth_main(["--out", str(frames), "--frames", "1", "--seed", "3", "--split", "test",
-                       "--no-progress"]) == 0
+def _run_on_real_frames(model_dir, frames, tmp_path, *options: str) -> int:
+    """mempose-run on real rendered frames (so that the options are what fails) -> exit status."""
     return run_main(["--images", str(frames), "--model", str(model_dir), "--out", str(tmp_path / "out"),
                      *options, "--no-progress"])
 
 
-def test_mempose_run_without_openvino_exits_2(tiny_dir, tmp_path, monkeypatch, capsys):
+def test_mempose_run_without_openvino_exits_2(tiny_dir, rendered_frames, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "openvino", None)
-    assert _run_on_one_frame(tiny_dir[1], tmp_path, "--backend", "openvino") == 2
+    assert _run_on_real_frames(tiny_dir[1], rendered_frames, tmp_path, "--backend", "openvino") == 2
     assert "pip install openvino" in capsys.readouterr().err
 
 
-def test_bf16_needs_the_openvino_backend(tiny_dir, tmp_path, capsys):
+def test_bf16_needs_the_openvino_backend(tiny_dir, rendered_frames, tmp_path, capsys):
     with pytest.raises(ValueError, match="bf16.*needs backend 'openvino'"):
         PoseSession(tiny_dir[1], precision="bf16")
-    assert _run_on_one_frame(tiny_dir[1], tmp_path, "--precision", "bf16") == 2
+    assert _run_on_real_frames(tiny_dir[1], rendered_frames, tmp_path, "--precision", "bf16") == 2
     assert "precision 'bf16' needs backend 'openvino'" in capsys.readouterr().err
     assert not (tmp_path / "out" / "poses.jsonl").exists()
 
