@@ -1,10 +1,10 @@
 """kNN, three-NN and inverse-distance interpolation: known answers, naive twins, ONNX parity."""
 
-import io
 
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_and_open
 
 from mempose.model.ops.knn import (
     interpolate_features,
@@ -18,7 +18,6 @@ from mempose.model.ops.knn import (
     three_nn,
     three_nn_naive,
 )
-from mempose.runtime.ort_env import open_session
 
 
 def _line(xs):
@@ -118,13 +117,7 @@ def test_onnx_export_matches_torch():
     query, ref, ref_feats = torch.randn(2, 256, 3), torch.randn(2, 64, 3), torch.randn(2, 64, 32)
     module = _InterpAndKnn()
     names = ["query", "ref", "ref_feats", "interp", "near_sq", "idx"]
-    buf = io.BytesIO()
-    torch.onnx.export(
-        module, (query[:1], ref[:1], ref_feats[:1]), buf, dynamo=False, opset_version=17,
-        input_names=names[:3], output_names=names[3:],
-        dynamic_axes={n: {0: "batch"} for n in names},
-    )
-    session = open_session(buf.getvalue())
+    session = export_and_open(module, (query[:1], ref[:1], ref_feats[:1]), names[:3], names[3:])
     for batch in (1, 2):
         feeds = {
             "query": query[:batch].numpy(),
