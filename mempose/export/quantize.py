@@ -17,57 +17,23 @@ least 95 % of the objects are within 1 degree AND 0.5 cm; otherwise they are rem
 directory stays as it was) unless ``force``. The manifest lists them under the optional top-level
 key ``"int8"`` (graph files, options, accuracy) and hashes them in ``"files"``.
 
-Decisions, measured on two 2-core machines (onnxruntime 1.32, 2 threads, batch 4, random weights).
-First an AMD EPYC with AVX2 + FMA only (no VNNI): 3 warm-up runs then the median of 15 runs
-alternating fp32 and int8; int8 = MatMul nodes quantized, reduce_range, as shipped::
+Decisions (their measurements: docs/performance.md, "Measurements behind the defaults"):
 
-    graph (preset)          fp32 ms   int8 ms   fp32/int8   file MB fp32 -> int8
-    encoder (tiny)            131.6     132.6     0.99         4.6 -> 4.3
-    memory_read (tiny)          0.37      0.47    0.79         0.05 -> 0.03
-    pose_head (tiny)            4.87      4.90    0.99         1.5 -> 0.6
-    encoder (vits14)         1165.8    1164.4     1.00       113.7 -> 39.7
-    memory_read (vits14)        2.35      2.60    0.91         0.8 -> 0.2
-    pose_head (vits14)         35.8      36.1     0.99        17.5 -> 6.2
-
-Then the Sapphire Rapids-class Xeon of ``cpu_baseline.md`` (AVX512-VNNI, AMX-INT8), medians over 8
-batches of ``benchmarks/fps.py`` (rendered objects, the same batches for both)::
-
-    graph (preset)          fp32 ms   int8 ms   fp32/int8
-    encoder (tiny)             64.7      67.1     0.96
-    encoder (vits14)          390.1     248.2     1.57
-    memory_read (vits14)        1.60      1.59    1.00
-    pose_head (vits14)         12.0      12.7     0.95
-
-With AMX the DINOv2 and keypoint-detector MatMuls run several times faster in int8; what is left of
-the vits14 encoder (ball queries, gathers, GAFA's memory-bound element-wise work) is not quantized,
-hence 1.57x for the graph. The tiny encoder is mostly such work and gains nothing.
-
-* Without VNNI, MLAS's u8s8 GEMM (``vpmaddubsw`` + ``vpmaddwd``) is no faster than its fp32 FMA
-  GEMM: a lone 1028x384x1536 MatMul ran 14.1 ms fp32 (86 GFLOP/s) vs 14.8 ms int8, and dynamic
-  quantization adds a min/max and a quantize pass over every activation. No graph gets faster on
-  this CPU; int8 buys 3x smaller weights here and speed only on CPUs with VNNI (``vpdpbusd``).
-* ``ConvInteger`` has no packed kernel (im2col + integer GEMM), onnxruntime's NCHWc fp32 ``Conv``
-  is much faster: quantizing the encoder's Conv nodes too made it 1.5x slower (tiny: 130.5 ->
-  197.4 ms; vits14: fp32/int8 0.87, its PointNet++ SA layers 4x slower) and less accurate (tiny.pt:
-  95.3 % of objects within the tolerances instead of 100 %). So the encoder's Convs stay fp32 and
-  only its MatMuls (DINOv2 blocks, keypoint detector, GAFA MLPs) are quantized: ``ENCODER_OP_TYPES``.
-* memory_read and pose_head stay fp32 (``QUANTIZED_GRAPHS``): int8 does not pay (no faster, the read
-  is slower) and they are a small share of the frame. The encoder is quantized because it holds
-  most of the weights and int8 is what the export is asked for.
-
-Not used: onnxruntime's ``quant_pre_process``. Its symbolic shape inference fails on the encoder
-(an assertion in ``_infer_Reshape`` on the data-dependent reshapes); without it, it only turns
-``Constant`` nodes into initializers, which changes nothing the quantizer does.
-
-``reduce_range``: without VNNI, ``vpmaddubsw`` adds two u8 x s8 products into a saturating int16,
-which overflows when both operands are near full range; ``reduce_range=True`` quantizes weights to 7
-bits (+-64) so that the pair sum cannot saturate (255 * 64 * 2 < 32767). Measured with the check
-below (64 rendered objects, MatMul-only encoder): shipped tiny.pt, reduce_range False: 79.7 % within
-1 deg / 0.5 cm (median 0.42 deg, max 2.9 deg) -> fails; True: 100 % (median 0.051 deg, max 0.22 deg,
-translation max 0.086 cm). vits14 random weights: False 100 % (median 0.109 deg, max 0.22 deg), True
-100 % (median 0.017 deg, max 0.033 deg, translation max 0.004 cm). So
-``REDUCE_RANGE = True``: the saturation is real on this CPU, and on VNNI CPUs (no saturation) 7-bit
-weights cost little.
+* Only the encoder is quantized (``QUANTIZED_GRAPHS``): it holds most of the weights; memory_read and
+  pose_head are a small share of the frame and int8 makes them no faster.
+* In the encoder only MatMuls (DINOv2 blocks, keypoint detector, GAFA MLPs) are quantized
+  (``ENCODER_OP_TYPES``): ``ConvInteger`` has no packed kernel (im2col + integer GEMM), so int8
+  Convs are slower than onnxruntime's NCHWc fp32 ``Conv`` and less accurate.
+* int8 is faster only on CPUs with VNNI (``vpdpbusd``) or AMX; without them MLAS's u8s8 GEMM is no
+  faster than its fp32 GEMM and dynamic quantization adds passes over every activation, so int8
+  then buys smaller weight files only.
+* ``REDUCE_RANGE = True``: without VNNI, ``vpmaddubsw`` adds two u8 x s8 products into a saturating
+  int16, which overflows when both operands are near full range; 7-bit weights (+-64) cannot
+  saturate (255 * 64 * 2 < 32767). The saturation is real (the shipped tiny model fails the check
+  without it), and on VNNI CPUs 7-bit weights cost little.
+* Not used: onnxruntime's ``quant_pre_process``. Its symbolic shape inference fails on the encoder
+  (an assertion in ``_infer_Reshape`` on the data-dependent reshapes); without it, it only turns
+  ``Constant`` nodes into initializers, which changes nothing the quantizer does.
 """
 from __future__ import annotations
 

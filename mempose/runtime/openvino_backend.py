@@ -9,43 +9,13 @@ reads the ONNX file itself; the ``"batch"`` axis (dim 0) stays dynamic, so one c
 every batch size. ``openvino`` is imported only when a graph is opened: it is the ``mempose[openvino]``
 extra, not a core dependency.
 
-Measured (openvino 2026.4.1 vs onnxruntime 1.32.0, this 2-core AVX2 EPYC, random weights, warm bank,
-batch 4, 2 threads, contenders alternating in one process with 50 ms pauses, 7 runs after 2 warm-ups;
-ms per object; "predict" is the whole ``PoseSession.predict`` incl. the NumPy FPS chain):
-
-======  ===========  ============  ===========  ============  =====================
-preset  ORT encoder  OV f32 enc.   ORT predict  OV f32 pred.  session creation (s)
-======  ===========  ============  ===========  ============  =====================
-tiny    43.7         36.9          51.6         44.3          ORT 0.30, OV 1.3
-vits14  303-306      285-288       318-323      300-302       ORT 0.77-0.85, OV 2.1-2.5
-======  ===========  ============  ===========  ============  =====================
-
-tiny: medians of a quiet run. vits14: best of 7 in each of three runs, because other jobs shared
-the 2 cores (medians swung 2x; the paired per-frame OV/ORT median ratio was 0.85-0.93 in each run). Under
-that contention OV slowed less than ORT. Poses agree within 1e-6. ``import openvino`` 0.25-0.45 s
-(onnxruntime 0.13-0.27 s). On that CPU the bf16 hint falls back to f32 (no bf16 units).
-
-On the 2-core Sapphire Rapids-class Xeon of ``cpu_baseline.md`` (AMX-BF16), medians over 8 batches
-of 4 rendered objects in ``benchmarks/fps.py``, encoder graph, ms per batch:
-
-======  ===========  ============  =============  ==============================
-preset  ORT fp32     OV f32        OV bf16        encoder session creation (s)
-======  ===========  ============  =============  ==============================
-tiny    64.7         71.2          59.4
-vits14  390.1        396.9         162.5          ORT 0.48, OV f32 1.49, bf16 2.36
-======  ===========  ============  =============  ==============================
-
-f32 OpenVINO is no faster than onnxruntime there. bf16 for the whole encoder runs it 2.4x faster,
-but OpenVINO then computes everything in bf16 (8-bit mantissa), point coordinates, centroid and
-neighbour distances included: the shipped *trained* tiny model's poses moved 14.8 deg (rotation,
-median) and 2 m (translation, median) from fp32 (random-weight vits14 stayed within the tolerance,
-which says nothing). Marking the geometric nodes ``disable_fp16_compression`` from Python changed
-nothing with openvino 2026.5. Hence :func:`open_openvino_split_graph`: the encoder is cut at the
-image backbone's feature grid into a bf16 head (the backbone) and an f32 tail (pixel sampling,
-PointNet++, keypoints, GAFA), one compiled model each, run back to back. Measured with that split
-(trained tiny on 32 rendered objects): rotation max 0.026 deg, translation max 0.005 cm from fp32;
-vits14 69.1 ms per object vs onnxruntime fp32 107.2 and int8 69.9 (same run). onnxruntime stays the
-default backend: openvino is an optional dependency and compiles slower (first pose later).
+Why the bf16 precision splits the encoder (:func:`open_openvino_split_graph`): with a bf16 hint
+OpenVINO computes everything in bf16 (8-bit mantissa), point coordinates, centroid and neighbour
+distances included, which moves a trained model's poses by degrees and metres; so the encoder is cut
+at the image backbone's feature grid into a bf16 head (the backbone) and an f32 tail (pixel
+sampling, PointNet++, keypoints, GAFA), one compiled model each, run back to back. onnxruntime stays
+the default backend: f32 OpenVINO is no faster, openvino is an optional dependency and it compiles
+slower (first pose later). The measurements: docs/performance.md, "Measurements behind the defaults".
 """
 from __future__ import annotations
 

@@ -13,27 +13,12 @@ Objects whose category buffer is not yet full skip the read (F_aug = F_global), 
 
 Each graph runs in chunks of at most ``max_batch`` objects: activations grow with the batch, while
 the outputs are small per object. Every graph computes each object on its own, so the concatenated
-chunks are the batch's outputs. The memory update runs on the whole batch in batch order between the encoder and the read,
-as before, so every read sees the bank after the whole batch's updates, chunked or not. Measured
-(tiny, onnxruntime 1.32): chunks of 2 or more objects give the unchunked outputs bit for bit; a run
-of one object differs by up to 4e-7 in the encoder's outputs (onnxruntime's kernels for a batch of
-one), which equal chunks avoid for max_batch >= 3.
-
-``predict`` of 300 objects (tiny, random weights, warm bank, random inputs; 2 onnxruntime threads on
-this 2-core EPYC, shared with other jobs, load 0.6-2.1): peak RSS of a fresh process (VmHWM, reset
-before the predict; the session and the inputs alone are 297 MB), and ms per object, median of 3-4
-runs alternating between the settings in one process (wall clock; CPU time of the process)::
-
-    max_batch   peak RSS MB   wall ms/object   CPU ms/object
-    4               414          25.5             39.6
-    8               527          25.1-25.8        40.6-41.0
-    16              765          26.9-28.1        45.0-47.0
-    32             1124          27.3             46.5
-    64             1923          27.9             48.3
-    None           4902          37.6             67.2
-
-Hence ``DEFAULT_MAX_BATCH = 8``: as fast as 4, faster than every larger setting here, and half the
-memory growth of 16.
+chunks are the batch's outputs. The memory update runs on the whole batch in batch order between
+the encoder and the read, as before, so every read sees the bank after the whole batch's updates,
+chunked or not. The chunks are of equal size, so with ``max_batch >= 3`` none holds a single object
+(onnxruntime picks other kernels for a batch of one, whose outputs differ in the last bits).
+``DEFAULT_MAX_BATCH = 8`` is as fast as smaller chunks and much leaner than larger ones:
+docs/performance.md, "Measurements behind the defaults", has the table.
 """
 from __future__ import annotations
 
@@ -66,7 +51,7 @@ from mempose.runtime.openvino_backend import (
 )
 from mempose.runtime.ort_env import open_session
 
-DEFAULT_MAX_BATCH = 8  # objects per graph run: the fastest and among the leanest (module doc's table)
+DEFAULT_MAX_BATCH = 8  # objects per graph run: the fastest and among the leanest (docs/performance.md)
 
 
 def check_precision_backend(precision: Precision, backend: Backend) -> None:
@@ -112,8 +97,9 @@ class PoseSession:
             (``backend="openvino"`` only): the fp32 graphs, with the encoder split at the image
             backbone's feature grid and the backbone compiled in bfloat16 (AMX / AVX512-BF16;
             elsewhere f32 with a warning), everything after it f32. All of the encoder in bf16 would
-            put point coordinates and neighbour distances into an 8-bit mantissa and move the trained
-            tiny model's rotations about 15 deg; the backbone alone stays within 0.03 deg / 0.01 cm.
+            put point coordinates and neighbour distances into an 8-bit mantissa and move a trained
+            model's poses by degrees; the backbone alone moves them by hundredths of a degree
+            (docs/performance.md).
         allow_unverified: run a directory whose export was not verified against torch (``--no-verify``)
             or failed that check; refused by default (``mempose-run --allow-unverified``).
         allow_staging: accept a manifest with ``status: "staging"``: only for the exporter's own
