@@ -225,8 +225,11 @@ def fill_missing_depth(depth_m: np.ndarray, max_depth: float = FILL_MAX_DEPTH) -
     return np.where(restored, max_depth - filled, np.float32(0.0)).astype(np.float32)
 
 
-# A one-entry cache keyed by the depth map's bytes: the runtime calls instance_inputs once per
-# object of a frame with the same raw depth map, and the fill is by far the slowest step.
+# A one-entry cache keyed by the depth map's bytes, for callers of instance_inputs with the default
+# fill_holes=True on each object of one frame (the fill is by far the slowest step). mempose's own
+# callers (Predictor, NocsTrainDataset, the int8 check, benchmarks/fps.py) call prepare_depth once per
+# frame and pass fill_holes=False, so they only pay the hash (NocsTrainDataset hits it only when one
+# frame is drawn twice in a row).
 _FILL_CACHE: tuple[bytes, np.ndarray] | None = None
 
 
