@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from onnx_helpers import export_onnx
 
 from mempose.model.resnet import (
     BasicBlock,
@@ -157,14 +158,7 @@ def _seed():
     torch.manual_seed(0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # On the shared 2-core machine a second OpenMP thread that loses its core stalls every op at
-    # the barrier (100x slower for the small modules here); one thread is faster overall.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,28 +233,17 @@ def calibrate_bn(module: nn.Module, *inputs: torch.Tensor) -> nn.Module:
     return module.eval()
 
 
-def onnx_parity(
-    module: nn.Module, inputs: torch.Tensor, path, check_batches=(None,), expected_shape=None
-) -> float:
+def onnx_parity(module: nn.Module, inputs: torch.Tensor, check_batches=(None,), expected_shape=None) -> float:
     """Export (legacy, opset 17, dynamic batch), run onnxruntime, return max |torch - ort|.
 
     ``check_batches``: batch sizes to run (None = the export batch); other sizes are made by
     repeating / slicing ``inputs`` to exercise the dynamic batch axis.
     """
     module.eval()
-    torch.onnx.export(
-        module,
-        (inputs,),
-        str(path),
-        dynamo=False,
-        opset_version=17,
-        input_names=["input"],
-        output_names=["output"],
-        dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}},
-    )
-    model = onnx.load(str(path))
+    blob = export_onnx(module, (inputs,), ["input"], ["output"])
+    model = onnx.load_from_string(blob)
     assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
-    session = open_session(path)
+    session = open_session(blob)
     worst = 0.0
     for batch in check_batches:
         feed = inputs if batch is None else inputs.repeat(math.ceil(batch / inputs.shape[0]), 1, 1, 1)[:batch]
@@ -665,22 +648,22 @@ def test_load_error_wrong_content_and_wrong_module(tmp_path):
 # ONNX export + onnxruntime parity (eval mode)
 
 
-def test_onnx_basic_block_and_small_trunk(tmp_path):
+def test_onnx_basic_block_and_small_trunk():
     block = calibrate_bn(BasicBlock(8, 16, stride=2, dilation=2), torch.randn(4, 8, 20, 20))
-    assert onnx_parity(block, torch.randn(2, 8, 20, 20), tmp_path / "block.onnx", (None, 3)) < 1e-4
+    assert onnx_parity(block, torch.randn(2, 8, 20, 20), (None, 3)) < 1e-4
     trunk = ResNet18(num_classes=None, channels=(8, 16, 32, 64))
     calibrate_bn(trunk, torch.randn(4, 3, 64, 64))
-    assert onnx_parity(trunk, torch.randn(2, 3, 64, 64), tmp_path / "trunk.onnx", (None, 1)) < 1e-4
+    assert onnx_parity(trunk, torch.randn(2, 3, 64, 64), (None, 1)) < 1e-4
 
 
-def test_onnx_pyramid_with_non_divisible_pool_sizes(tmp_path):
+def test_onnx_pyramid_with_non_divisible_pool_sizes():
     # 28 / 3 and 28 / 6 are what the exporter cannot do with adaptive_avg_pool2d.
     pyramid = PyramidPooling(32, 64, grid_size=28).eval()
-    assert onnx_parity(pyramid, torch.randn(2, 32, 28, 28), tmp_path / "pyramid.onnx", (None, 1)) < 1e-4
+    assert onnx_parity(pyramid, torch.randn(2, 32, 28, 28), (None, 1)) < 1e-4
 
 
 @pytest.mark.parametrize("out_size", [None, 13])
-def test_onnx_psp_upsample(tmp_path, out_size):
+def test_onnx_psp_upsample(out_size):
     class Wrapper(nn.Module):
         def __init__(self):
             super().__init__()
@@ -690,12 +673,12 @@ def test_onnx_psp_upsample(tmp_path, out_size):
             return self.stage(x, out_size)
 
     wrapper = calibrate_bn(Wrapper(), torch.randn(4, 8, 6, 6))
-    assert onnx_parity(wrapper, torch.randn(2, 8, 6, 6), tmp_path / "up.onnx", (None, 1)) < 1e-4
+    assert onnx_parity(wrapper, torch.randn(2, 8, 6, 6), (None, 1)) < 1e-4
 
 
-def test_onnx_full_psp_resnet18_224(tmp_path):
+def test_onnx_full_psp_resnet18_224():
     # Batch 1 only (about 46 GFLOP per crop); the dynamic batch axis is exercised on the parts above.
     model = PSPResNet18()
     calibrate_bn(model, torch.randn(1, 3, 160, 160))  # BN stats from a cheaper crop, close to 224's
     images = torch.randn(1, 3, 224, 224)
-    assert onnx_parity(model, images, tmp_path / "psp.onnx", expected_shape=(1, 128, 224, 224)) < 1e-4
+    assert onnx_parity(model, images, expected_shape=(1, 128, 224, 224)) < 1e-4
