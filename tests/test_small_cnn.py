@@ -7,6 +7,7 @@ import onnx
 import pytest
 import torch
 import torch.nn as nn
+from onnx_helpers import export_onnx
 
 from mempose.model.small_cnn import SmallCNN
 from mempose.runtime.ort_env import open_session
@@ -17,13 +18,7 @@ def _seed():
     torch.manual_seed(0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # A second OpenMP thread that loses its core on the shared machine stalls every small op.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def calibrate_bn(module: nn.Module, images: torch.Tensor) -> nn.Module:
@@ -167,24 +162,14 @@ def test_rejects_empty_widths():
 
 
 @pytest.mark.parametrize("out_channels,widths", [(128, (32, 64, 96)), (32, (16, 32, 48))])
-def test_onnx_export_and_onnxruntime_parity(tmp_path, out_channels, widths):
+def test_onnx_export_and_onnxruntime_parity(out_channels, widths):
     model = SmallCNN(out_channels=out_channels, widths=widths)
     calibrate_bn(model, torch.randn(4, 3, 224, 224))
     images = torch.randn(2, 3, 224, 224)
-    path = tmp_path / "small_cnn.onnx"
-    torch.onnx.export(
-        model,
-        (images,),
-        str(path),
-        dynamo=False,
-        opset_version=17,
-        input_names=["rgb"],
-        output_names=["tokens"],
-        dynamic_axes={"rgb": {0: "batch"}, "tokens": {0: "batch"}},
-    )
-    graph = onnx.load(str(path)).graph
+    blob = export_onnx(model, (images,), ["rgb"], ["tokens"])
+    graph = onnx.load_from_string(blob).graph
     assert graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
-    session = open_session(path)
+    session = open_session(blob)
     for feed in (images, torch.randn(3, 3, 224, 224)):  # export batch, then another batch size
         with torch.no_grad():
             expected = model(feed).numpy()
