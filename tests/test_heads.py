@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import torch
+from onnx_helpers import export_and_open
 from torch import nn
 
 from mempose.model.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor, SelfAttentionBlock
-from mempose.runtime.ort_env import open_session
 
 NUM_KPTS = 96
 
@@ -25,20 +23,10 @@ def _randomise_bn(module: nn.Module) -> None:
                 layer.bias.uniform_(-0.2, 0.2)
 
 
-def _onnx_session(module: nn.Module, inputs: tuple, input_names: list, output_names: list):
-    dynamic = {name: {0: "batch"} for name in input_names + output_names}
-    buffer = io.BytesIO()
-    torch.onnx.export(
-        module, inputs, buffer, dynamo=False, opset_version=17,
-        input_names=input_names, output_names=output_names, dynamic_axes=dynamic,
-    )
-    return open_session(buffer.getvalue())
-
-
 def _check_onnx(module: nn.Module, export_inputs: tuple, run_inputs: tuple, input_names, output_names):
     """Export at one batch size, run onnxruntime at another, compare every output with torch."""
     module.eval()
-    session = _onnx_session(module, export_inputs, input_names, output_names)
+    session = export_and_open(module, export_inputs, input_names, output_names)
     feeds = {name: tensor.numpy() for name, tensor in zip(input_names, run_inputs)}
     ort_outs = session.run(None, feeds)
     with torch.no_grad():
