@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import io
 import math
 
 import numpy as np
 import pytest
 import torch
+from onnx_helpers import export_and_open
 from torch import nn
 
 from mempose.model.ops.rotation import (
@@ -16,7 +16,6 @@ from mempose.model.ops.rotation import (
     rotation_angle_deg,
     rotation_angle_deg_numpy,
 )
-from mempose.runtime.ort_env import open_session
 
 
 def _rot_z(deg: float) -> torch.Tensor:
@@ -108,13 +107,7 @@ class _Ortho6dModule(nn.Module):
 def test_onnx_export_matches_torch():
     torch.manual_seed(4)
     module = _Ortho6dModule()
-    buffer = io.BytesIO()
-    torch.onnx.export(
-        module, (torch.randn(2, 6),), buffer, dynamo=False, opset_version=17,
-        input_names=["rot6d"], output_names=["rotation"],
-        dynamic_axes={"rot6d": {0: "batch"}, "rotation": {0: "batch"}},
-    )
-    session = open_session(buffer.getvalue())
+    session = export_and_open(module, (torch.randn(2, 6),), ["rot6d"], ["rotation"])
     rot6d = torch.randn(5, 6)  # a different batch size than at export time
     (ort_out,) = session.run(None, {"rot6d": rot6d.numpy()})
     np.testing.assert_allclose(ort_out, module(rot6d).numpy(), atol=1e-4, rtol=0)
