@@ -1,21 +1,17 @@
 """Counted FLOPs of exported graphs: the analytic ViT-S/14 figure and a hand-counted small graph."""
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import torch
 import torch.nn as nn
+from onnx_helpers import export_onnx
 
 from mempose.export.flops import count_graph_flops
 from mempose.model.dinov2 import DinoVisionTransformer, make_synthetic_dinov2_state_dict
 
 
 def _export(module: nn.Module, example: torch.Tensor, path) -> None:
-    buffer = io.BytesIO()
-    torch.onnx.export(module.eval(), (example,), buffer, dynamo=False, opset_version=17, input_names=["x"],
-                      output_names=["y"], dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}})
-    path.write_bytes(buffer.getvalue())
+    path.write_bytes(export_onnx(module.eval(), (example,), ["x"], ["y"]))
 
 
 class _Tokens(nn.Module):
