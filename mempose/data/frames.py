@@ -47,6 +47,7 @@ from mempose.conventions import (
     nocs_category,
 )
 from mempose.data.detections import DetectionError, read_detections
+from mempose.data.preprocess import depth_to_metres
 from mempose.errors import MemPoseError
 from mempose.safe_pickle import DataPickleError, load_data_pickle, scan_data_pickle
 
@@ -285,7 +286,7 @@ def decode_nocs_depth(image: np.ndarray, path: Path | str = "<depth>",
     depth[:, :, 2]``); the value 32001 means no depth.
     """
     if image.ndim == 2 and image.dtype == np.uint16:
-        return image.astype(np.float32) * np.float32(depth_scale)
+        return depth_to_metres(image, depth_scale)
     if image.ndim == 3 and image.shape[2] >= 3 and image.dtype == np.uint8:
         encoded = image[:, :, 1].astype(np.int32) * 256 + image[:, :, 2].astype(np.int32)
         millimetres = np.where(encoded == CAMERA_NO_DEPTH, 0, encoded).astype(np.float32)
@@ -938,7 +939,7 @@ def read_simple_frame(
     depth_path = _first_existing(root / "depth", name, (".png", ".tiff", ".tif"), "depth")
     raw_depth = _read_image(depth_path, "depth", max_pixels)
     if raw_depth.ndim == 2 and raw_depth.dtype == np.uint16:
-        depth_m = raw_depth.astype(np.float32) * np.float32(depth_scale)
+        depth_m = depth_to_metres(raw_depth, depth_scale)
     elif raw_depth.ndim == 2 and raw_depth.dtype == np.float32 and depth_path.suffix.lower() != ".png":
         depth_m, depth_scale = raw_depth, None
     else:

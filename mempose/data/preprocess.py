@@ -233,6 +233,15 @@ def fill_missing_depth(depth_m: np.ndarray, max_depth: float = FILL_MAX_DEPTH) -
 _FILL_CACHE: tuple[bytes, np.ndarray] | None = None
 
 
+def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Integer depth units -> float32 metres: divided by the units per metre (``1 / depth_scale``).
+
+    Dividing (rather than multiplying by ``depth_scale``) makes millimetre maps come out exactly as the
+    NOCS / AG-Pose loaders' ``depth / 1000`` does, bit for bit; one rule for every reader and the API.
+    """
+    return np.asarray(raw).astype(np.float32) / np.float32(1.0 / depth_scale)
+
+
 def prepare_depth(depth_m: np.ndarray, fill_holes: bool = True, max_depth: float = FILL_MAX_DEPTH) -> np.ndarray:
     """The depth map every instance of a frame is sampled from: holes zeroed, optionally filled.
 

@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mempose.conventions import Backend, Intrinsics, MemoryMode, Precision
-from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
+from mempose.data.preprocess import InstanceError, depth_to_metres, instance_inputs, prepare_depth
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
@@ -214,7 +214,7 @@ class Predictor:
                 raise ValueError("depth_scale is needed with uint16 depth (metres per unit, e.g. 0.001 for mm)")
             if not (np.isfinite(depth_scale) and depth_scale > 0):
                 raise ValueError(f"depth_scale must be a positive number, got {depth_scale!r}")
-            depth_m = depth.astype(np.float32) * np.float32(depth_scale)
+            depth_m = depth_to_metres(depth, depth_scale)
         elif depth.dtype in (np.float32, np.float64):
             if depth_scale is not None:
                 raise ValueError("depth_scale applies to uint16 depth only; float depth is in metres")
