@@ -147,18 +147,14 @@ def test_fill_drops_depth_beyond_max_depth():
     np.testing.assert_allclose(fill_missing_depth(depth, max_depth=8.0), depth, atol=1e-5)
 
 
-def test_prepare_depth_caches_by_content_and_cleans_nan():
+def test_prepare_depth_is_read_only_and_cleans_nan():
     depth = np.full((48, 64), 0.7, dtype=np.float32)
     depth[5, 5] = np.nan
     first = prepare_depth(depth)
-    again = prepare_depth(depth.copy())
-    assert again is first and not first.flags.writeable
+    assert np.array_equal(prepare_depth(depth.copy()), first) and not first.flags.writeable
     assert first[5, 5] == pytest.approx(0.7)
     raw = prepare_depth(depth, fill_holes=False)
-    assert raw[5, 5] == 0.0 and np.isnan(depth[5, 5])
-    other = depth.copy()
-    other[10, 10] = 0.9
-    assert prepare_depth(other) is not first
+    assert raw[5, 5] == 0.0 and np.isnan(depth[5, 5]) and not raw.flags.writeable
 
 
 # ---------------------------------------------------------------------------- back-projection

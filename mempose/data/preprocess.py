@@ -17,7 +17,6 @@ Conventions
 """
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -225,14 +224,6 @@ def fill_missing_depth(depth_m: np.ndarray, max_depth: float = FILL_MAX_DEPTH) -
     return np.where(restored, max_depth - filled, np.float32(0.0)).astype(np.float32)
 
 
-# A one-entry cache keyed by the depth map's bytes, for callers of instance_inputs with the default
-# fill_holes=True on each object of one frame (the fill is by far the slowest step). mempose's own
-# callers (Predictor, NocsTrainDataset, the int8 check, benchmarks/fps.py) call prepare_depth once per
-# frame and pass fill_holes=False, so they only pay the hash (NocsTrainDataset hits it only when one
-# frame is drawn twice in a row).
-_FILL_CACHE: tuple[bytes, np.ndarray] | None = None
-
-
 def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
     """Integer depth units -> float32 metres: divided by the units per metre (``1 / depth_scale``).
 
@@ -246,8 +237,8 @@ def prepare_depth(depth_m: np.ndarray, fill_holes: bool = True, max_depth: float
     """The depth map every instance of a frame is sampled from: holes zeroed, optionally filled.
 
     NaN, inf and non-positive values become 0 (no depth). With ``fill_holes`` the map is completed
-    with :func:`fill_missing_depth` (AG-Pose does this in training and at test). Repeated calls with
-    the same content return the same cached read-only array.
+    with :func:`fill_missing_depth` (AG-Pose does this in training and at test). Call it once per frame
+    and pass the result with ``fill_holes=False`` to :func:`instance_inputs` for each object.
 
     Args:
         depth_m: (H, W) depth in metres (any float or integer dtype). Not modified.
@@ -257,7 +248,6 @@ def prepare_depth(depth_m: np.ndarray, fill_holes: bool = True, max_depth: float
     Returns:
         (H, W) float32 metres, read-only.
     """
-    global _FILL_CACHE
     depth = np.ascontiguousarray(depth_m, dtype=np.float32)
     if depth.ndim != 2:
         raise InstanceError(f"depth must be (H, W), got shape {depth.shape}")
@@ -265,15 +255,8 @@ def prepare_depth(depth_m: np.ndarray, fill_holes: bool = True, max_depth: float
         clean = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0)).astype(np.float32)
         clean.flags.writeable = False
         return clean
-    digest = hashlib.blake2b(depth.data, digest_size=20)
-    digest.update(repr((depth.shape, float(max_depth))).encode())
-    key = digest.digest()
-    cached = _FILL_CACHE
-    if cached is not None and cached[0] == key:
-        return cached[1]
     filled = fill_missing_depth(depth, max_depth=max_depth)
     filled.flags.writeable = False
-    _FILL_CACHE = (key, filled)
     return filled
 
 
