@@ -59,9 +59,9 @@ from mempose.data.preprocess import instance_inputs, prepare_depth
 from mempose.export.exporter import export_model
 from mempose.export.flops import count_graph_flops
 from mempose.export.quantize import compare_sessions, rendered_test_batches
+from mempose.geometry.fps import fps_index_chain
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
-from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.ort_env import configure_global_pool, open_session
 from mempose.runtime.run import Runner, open_source
 from mempose.runtime.session import PoseSession

@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from mempose.export.exporter import random_valid_inputs
+from mempose.geometry.fps import fps_index_chain
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose
-from mempose.runtime.fps import fps_index_chain
 
 # The paper's Table "Detailed comparison" (REAL275), as printed there: parameters (M) and inference
 # speed IT (frames/s, on the paper's GPU). Not measured here.

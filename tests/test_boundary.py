@@ -58,7 +58,7 @@ def test_the_walk_finds_the_torch_free_modules_the_runtime_needs():
                  "mempose.cli_common", "mempose.data.frames", "mempose.data.preprocess", "mempose.data.detections",
                  "mempose.data.shapes", "mempose.data.synth", "mempose.memory_bank.bank", "mempose.eval.metrics",
                  "mempose.eval.cli", "mempose.runtime.run", "mempose.runtime.predictor", "mempose.runtime.session",
-                 "mempose.runtime.fps", "mempose.runtime.manifest"):
+                 "mempose.geometry.fps", "mempose.runtime.manifest"):
         assert name in TORCH_FREE, name
     assert "mempose.model.memory" not in TORCH_FREE and "mempose.data.dataset" not in TORCH_FREE
 
@@ -146,9 +146,9 @@ def imported_modules(module: str, source: str) -> list[tuple[int, str]]:
 
 
 def test_import_scan_sees_nested_and_relative_imports():
-    source = "def f():\n    from ..model import config\n    import mempose.train.trainer\nfrom . import fps\n"
+    source = "def f():\n    from ..model import config\n    import mempose.train.trainer\nfrom . import session\n"
     names = [name for _, name in imported_modules("mempose.runtime.run", source)]
-    assert "mempose.model.config" in names and "mempose.train.trainer" in names and "mempose.runtime.fps" in names
+    assert "mempose.model.config" in names and "mempose.train.trainer" in names and "mempose.runtime.session" in names
 
 
 @pytest.mark.parametrize("module", TORCH_FREE)

@@ -14,10 +14,10 @@ import torch
 
 from mempose.export.cli import main as export_main
 from mempose.export.exporter import export_model, random_valid_inputs
+from mempose.geometry.fps import fps_index_chain
 from mempose.memory_bank import MemoryBank
 from mempose.model.config import get_preset
 from mempose.model.network import MemPose
-from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import ManifestError, load_manifest, sha256_of, write_manifest
 from mempose.runtime.session import PoseSession
 
@@ -223,7 +223,7 @@ def test_runtime_imports_without_torch_or_onnx():
     code = (
         "import sys\n"
         "sys.modules['torch'] = None\n"  # any 'import torch' now raises ImportError
-        "import mempose.runtime.session, mempose.runtime.fps, mempose.runtime.manifest, mempose.memory_bank\n"
+        "import mempose.runtime.session, mempose.geometry.fps, mempose.runtime.manifest, mempose.memory_bank\n"
         "assert 'onnx' not in sys.modules, 'the runtime must not import onnx'\n"
         "print('ok')\n"
     )

@@ -15,8 +15,8 @@ import pytest
 
 from mempose.data.synth import main as synth_main
 from mempose.export.exporter import export_model, random_valid_inputs
+from mempose.geometry.fps import fps_index_chain
 from mempose.model.network import MemPose
-from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.run import main as run_main
 from mempose.runtime.session import PoseSession
 

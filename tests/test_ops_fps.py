@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from mempose.geometry import fps as np_fps
 from mempose.model.ops import fps as torch_fps
-from mempose.runtime import fps as np_fps
 
 CHAIN = (512, 256, 128, 64)
 
@@ -193,7 +193,7 @@ def test_bad_arguments():
 
 
 def test_runtime_module_does_not_import_torch():
-    code = "import sys, mempose.runtime.fps; assert 'torch' not in sys.modules, 'torch imported'"
+    code = "import sys, mempose.geometry.fps; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

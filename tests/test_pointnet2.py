@@ -7,8 +7,8 @@ import pytest
 import torch
 from onnx_helpers import export_onnx
 
+from mempose.geometry.fps import fps_index_chain as numpy_fps_chain
 from mempose.model.pointnet2 import PointNet2MSG
-from mempose.runtime.fps import fps_index_chain as numpy_fps_chain
 from mempose.runtime.ort_env import open_session
 
 # agpose_spec.md section 3, with the input width of every SharedMLP written out.

@@ -49,9 +49,9 @@ from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS, MEM
 from mempose.errors import MemPoseError
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
 from mempose.export.quantize import DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir, refusal_message
+from mempose.geometry.fps import fps_index_chain
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
-from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import (
     BANK_NAME,
     CAMERA_INTRINSICS,

@@ -15,7 +15,7 @@ Conventions
 * ``fps_idx``: the farthest-point-sampling chain of ``points`` (as given, not centred: FPS is
   translation invariant and this keeps the input bit-identical across implementations), 4 tensors
   (B, 512), (B, 256), (B, 128), (B, 64), each indexing the previous level's points
-  (``mempose.runtime.fps.fps_index_chain``); computed in torch when not given.
+  (``mempose.geometry.fps.fps_index_chain``); computed in torch when not given.
 * ``category``: (B,) int64, index into ``config.categories``.
 * Rotation R (B, 3, 3) maps object (NOCS) axes to camera axes, column vectors: p_cam = s_diag * R p + t.
   ``size`` (B, 3) is the metric box extents; t (B, 3) the box centre in the camera frame, metres.

@@ -23,7 +23,7 @@ Conventions:
 * grouping uses ``use_xyz=True``: the neighbour-minus-centre offset (3 channels) comes **before**
   the grouped features of each neighbour;
 * the FPS chain is an input: ``fps_idx[l]`` (B, npoints[l]) int64 indexes the level l-1 points
-  (the input cloud for l = 0; see :mod:`mempose.runtime.fps`), so the exported graph holds no
+  (the input cloud for l = 0; see :mod:`mempose.geometry.fps`), so the exported graph holds no
   sampling loop.
 """
 
@@ -251,7 +251,7 @@ class PointNet2MSG(nn.Module):
         Args:
             points: (B, N, 3) centred object points in metres.
             fps_idx: the FPS chain, one (B, npoints[l]) int64 tensor per level, ``fps_idx[l]``
-                indexing the level l-1 points (:func:`mempose.runtime.fps.fps_index_chain`). When
+                indexing the level l-1 points (:func:`mempose.geometry.fps.fps_index_chain`). When
                 None it is computed here with the torch FPS (training convenience; never exported).
 
         Returns:

@@ -32,8 +32,8 @@ import numpy as np
 import onnxruntime as ort
 
 from mempose.conventions import BACKENDS, MEMORY_MODES, PRECISIONS, Backend, MemoryMode, Precision
+from mempose.geometry.fps import fps_index_chain
 from mempose.memory_bank import MemoryBank, MemoryBankError
-from mempose.runtime.fps import fps_index_chain
 from mempose.runtime.manifest import (
     BATCH_AXIS,
     GRAPH_NAMES,

@@ -51,11 +51,11 @@ from mempose.cli_common import (
     threads_arg,
 )
 from mempose.errors import MemPoseError
+from mempose.geometry.fps import fps_index_chain
 from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
 from mempose.model.config import PRESETS, MemPoseConfig, get_preset
 from mempose.model.losses import MemPoseLoss
 from mempose.model.network import MemPose, random_point_augmentation
-from mempose.runtime.fps import fps_index_chain
 
 TARGET_KEYS = ("rotation", "translation", "size", "points", "point_mask")
 POSITIVE_SETTINGS = ("iters", "batch", "save_every", "log_every", "cycles")

@@ -1,4 +1,4 @@
-"""Farthest point sampling in torch, bit-identical to the NumPy runtime (``mempose.runtime.fps``).
+"""Farthest point sampling in torch, bit-identical to the NumPy runtime (``mempose.geometry.fps``).
 
 One definition everywhere (the exported encoder takes the indices as inputs, so training and the
 runtime must agree exactly):

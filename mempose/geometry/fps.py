@@ -1,8 +1,8 @@
 """Farthest point sampling in NumPy: the canonical index chain shared by the runtime and training.
 
-The exported point encoder takes its FPS indices as graph inputs, so the CPU runtime (this file)
-and training (:mod:`mempose.model.ops.fps`, torch) must produce bit-identical index chains. Both
-follow one definition:
+The exported point encoder takes its FPS indices as graph inputs, so this file (the CPU runtime's
+chain) and its torch twin (:mod:`mempose.model.ops.fps`) must produce bit-identical index chains.
+Both follow one definition:
 
 * The points are rounded to float32 (what the network sees) and promoted to float64.
 * The squared distance is evaluated as ``dx*dx + dy*dy + dz*dz``, summed left to right.
