@@ -56,9 +56,9 @@ import numpy as np
 import torch
 
 from mempose.data.preprocess import instance_inputs, prepare_depth
+from mempose.eval.parity import compare_sessions, rendered_test_batches
 from mempose.export.exporter import export_model
 from mempose.export.flops import count_graph_flops
-from mempose.export.quantize import compare_sessions, rendered_test_batches
 from mempose.geometry.fps import fps_index_chain
 from mempose.model.config import PRESETS, get_preset
 from mempose.model.network import MemPose

@@ -149,7 +149,7 @@ def test_bf16_backbone_of_the_trained_model_keeps_poses_within_the_tolerances(tm
     against onnxruntime fp32 on rendered objects, with the export's int8 criterion (95 % within
     1 deg and 0.5 cm). On a CPU without bf16 units OpenVINO compiles f32 and says so."""
     ov = pytest.importorskip("openvino")
-    from mempose.export.quantize import compare_sessions
+    from mempose.eval.parity import compare_sessions
 
     model_dir = export_model(SHIPPED_TINY, tmp_path / "tiny", verify=False, log=lambda _: None).out_dir
     unverified = {"allow_unverified": True}  # exported with verify=False: this test compares backends
