@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import datetime
 import json
 import os
 import shutil
@@ -45,26 +44,25 @@ import torch
 
 import mempose
 from mempose.atomic import fsync_directory
-from mempose.conventions import DEFAULT_MAX_DEPTH, DEFAULT_MIN_VALID_POINTS, MEMORY_MODES
+from mempose.conventions import MEMORY_MODES
 from mempose.errors import MemPoseError
+from mempose.eval.parity import DEFAULT_TEST_OBJECTS
 from mempose.export.graphs import EncoderGraph, MemoryReadGraph, PoseHeadGraph, graph_specs
-from mempose.export.quantize import DEFAULT_TEST_OBJECTS, EXPORT_CHECK, Int8Report, quantize_model_dir, refusal_message
+from mempose.export.quantize import EXPORT_CHECK, Int8Report, quantize_model_dir, refusal_message
 from mempose.geometry.fps import fps_index_chain
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
 from mempose.runtime.manifest import (
     BANK_NAME,
-    CAMERA_INTRINSICS,
+    GRAPH_NAMES,
     MANIFEST_FORMAT,
     MANIFEST_NAME,
-    MANIFEST_VERSION,
     MAX_MANIFEST_BYTES,
     POSE_HEAD_OUTPUTS,
-    REAL275_INTRINSICS,
-    RGB_MEAN,
-    RGB_STD,
     STATUS_COMPLETE,
-    STATUS_STAGING,
+    GraphSpec,
+    build_manifest,
+    memory_section,
     write_manifest,
 )
 from mempose.runtime.session import PoseSession
@@ -240,57 +238,24 @@ def image_feature_tensor(encoder_path: Path, image_input: str = "rgb") -> str | 
     return crossing.pop() if len(crossing) == 1 else None
 
 
-def manifest_data(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int,
-                  image_features: str | None = None) -> dict:
+def model_manifest(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int,
+                   image_features: str | None = None) -> dict:
+    """The staged manifest of ``model`` exported to ``files`` (graph name -> file name):
+    :func:`~mempose.runtime.manifest.build_manifest` of the model's plain values."""
     cfg = model.config
     specs = graph_specs(model)
     mem = model.memory
-    return {
-        "format": MANIFEST_FORMAT,
-        "format_version": MANIFEST_VERSION,
-        "status": STATUS_STAGING,  # STATUS_COMPLETE only in the one final write (write_final_manifest)
-        "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "source_checkpoint": checkpoint.name,
-        "config": cfg.to_dict(),
-        "categories": list(cfg.categories),
-        "preprocessing": {
-            "image_size": cfg.image_size,
-            "num_points": cfg.num_points,
-            "rgb_mean": list(RGB_MEAN),
-            "rgb_std": list(RGB_STD),
-            "rgb_order": "RGB, /255, then (x - mean) / std",
-            "crop_rule": "agpose_square_bbox",
-            "crop_rule_doc": "side = (floor(max(h, w) / 40) + 1) * 40 capped at 440, centred on the bbox "
-                             "centre and shifted inside the image, resized to image_size (bilinear)",
-            "depth_unit": "millimetre (uint16)",
-            "default_intrinsics": dict(REAL275_INTRINSICS),
-            "camera_intrinsics": dict(CAMERA_INTRINSICS),
-            "fps_npoints": list(cfg.sa_npoints),
-            "min_valid_points": DEFAULT_MIN_VALID_POINTS,
-            "max_depth": DEFAULT_MAX_DEPTH,  # metres: the hole filling's limit, farther depth is dropped
-        },
-        "graphs": {
-            name: {"file": files[name], "inputs": [t.to_dict() for t in specs[name][0]],
-                   "outputs": [t.to_dict() for t in specs[name][1]]}
-            for name in ("encoder", "memory_read", "pose_head")
-        },
-        # the tensor where the encoder's image backbone ends (null: not found), for split precision
-        "encoder_image_features": image_features,
-        "memory": {
-            "file": BANK_NAME if mem is not None else None,
-            "enabled": mem is not None,
-            "length": mem.length if mem is not None else 0,
-            "dim": mem.entry_dim if mem is not None else cfg.feat_dim,
-            "strategy": mem.strategy if mem is not None else None,
-            "gumbel_scale": mem.gumbel_scale if mem is not None else None,
-            "topk": mem.topk if mem is not None else None,
-            "default_mode": "frozen",
-        },
-        "opset": opset,
-        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
-        "files": [*files.values(), *([BANK_NAME] if mem is not None else [])],
-        "verification": None,
-    }
+    memory = (memory_section(mem.entry_dim, mem.length, mem.strategy, mem.gumbel_scale, mem.topk)
+              if mem is not None else memory_section(cfg.feat_dim))
+    return build_manifest(
+        cfg.to_dict(),
+        {name: GraphSpec(files[name], *specs[name]) for name in GRAPH_NAMES},
+        memory,
+        source_checkpoint=checkpoint.name,
+        opset=opset,
+        versions={"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
+        image_features=image_features,
+    )
 
 
 def verify_export(model: MemPose, out_dir: Path, frames: int = 3, batch: int = 2, seed: int = 0,
@@ -583,8 +548,8 @@ def export_model(
             interrupts.check()
             if model.memory is not None:
                 export_bank(model, staged / BANK_NAME)
-            data = manifest_data(model, files, checkpoint, opset,
-                                 image_features=image_feature_tensor(staged / files["encoder"]))
+            data = model_manifest(model, files, checkpoint, opset,
+                                  image_features=image_feature_tensor(staged / files["encoder"]))
             write_manifest(staged, data)
             diffs: dict[str, float] = {}
             verified = None

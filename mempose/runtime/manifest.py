@@ -1,4 +1,5 @@
-"""``manifest.json`` of an exported model directory: schema, hashing and validation (no torch, no onnx).
+"""``manifest.json`` of an exported model directory: schema, building, hashing and validation (no torch,
+no onnx).
 
 A model directory holds ``encoder.onnx``, ``memory_read.onnx``, ``pose_head.onnx``, ``memory_bank.npz``
 and ``manifest.json``. The manifest records the format version, the export's ``status``, the network
@@ -26,23 +27,35 @@ manifest fails with the file and the reason instead of producing wrong poses:
   the recorded size and sha256.
 
 Unknown top-level keys are ignored (nothing reads them); inside the sections they are refused.
+
+:func:`build_manifest` is the writing side of the same schema: the exporter hands it plain values
+(config dict, graph specs, the memory section, versions) and gets the staged manifest, whose
+sections come from the small builders :func:`preprocessing_section` and :func:`memory_section`.
 """
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import math
 import os
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mempose import conventions
 from mempose.atomic import atomic_write_bytes
-from mempose.conventions import MEMORY_MODES, MEMORY_STRATEGIES, RGB_MEAN, RGB_STD  # noqa: F401 (RGB_*: re-exported)
+from mempose.conventions import (
+    DEFAULT_MAX_DEPTH,
+    DEFAULT_MIN_VALID_POINTS,
+    MEMORY_MODES,
+    MEMORY_STRATEGIES,
+    RGB_MEAN,
+    RGB_STD,
+)
 from mempose.errors import MemPoseError
 
 MANIFEST_NAME = "manifest.json"
@@ -63,6 +76,14 @@ BATCH_AXIS = "batch"  # the manifest's name of the dynamic axis
 # The manifest's JSON form of the NOCS cameras (mempose.conventions); RGB_MEAN / RGB_STD are re-exported.
 REAL275_INTRINSICS = conventions.REAL275_INTRINSICS.to_dict()
 CAMERA_INTRINSICS = conventions.CAMERA25_INTRINSICS.to_dict()
+
+# The preprocessing the graphs were exported for, as the manifest describes it (preprocessing_section).
+CROP_RULE = "agpose_square_bbox"
+CROP_RULE_DOC = ("side = (floor(max(h, w) / 40) + 1) * 40 capped at 440, centred on the bbox centre and shifted "
+                 "inside the image, resized to image_size (bilinear)")
+RGB_ORDER = "RGB, /255, then (x - mean) / std"
+DEPTH_UNIT = "millimetre (uint16)"
+DEFAULT_MEMORY_MODE = "frozen"  # the memory mode mempose-run uses unless told otherwise
 
 # What the runtime reads from the graphs by name (PoseSession unpacks pose_head's outputs in order).
 ENCODER_OUTPUTS = ("global_feats", "keypoints", "centroid")  # plus mem_entry with memory
@@ -280,7 +301,7 @@ MANIFEST_SCHEMA: Check = record(
             "rgb_mean": list_of(number(), length=3),
             "rgb_std": list_of(number(positive=True), length=3),
             "rgb_order": text(),
-            "crop_rule": text(("agpose_square_bbox",)),
+            "crop_rule": text((CROP_RULE,)),
             "crop_rule_doc": text(),
             "depth_unit": text(),
             "default_intrinsics": _INTRINSICS,
@@ -462,6 +483,80 @@ class Manifest:
 
     def path(self, file_name: str) -> Path:
         return self.directory / file_name
+
+
+# --- building a manifest: the exporter's side of the schema above (plain values, no torch) ----------
+
+def preprocessing_section(image_size: int, num_points: int, fps_npoints: Sequence[int]) -> dict[str, Any]:
+    """The ``preprocessing`` section: the network's input sizes and FPS levels, and the fixed constants."""
+    return {
+        "image_size": image_size,
+        "num_points": num_points,
+        "rgb_mean": list(RGB_MEAN),
+        "rgb_std": list(RGB_STD),
+        "rgb_order": RGB_ORDER,
+        "crop_rule": CROP_RULE,
+        "crop_rule_doc": CROP_RULE_DOC,
+        "depth_unit": DEPTH_UNIT,
+        "default_intrinsics": dict(REAL275_INTRINSICS),
+        "camera_intrinsics": dict(CAMERA_INTRINSICS),
+        "fps_npoints": list(fps_npoints),
+        "min_valid_points": DEFAULT_MIN_VALID_POINTS,
+        "max_depth": DEFAULT_MAX_DEPTH,  # metres: the hole filling's limit, farther depth is dropped
+    }
+
+
+def memory_section(dim: int, length: int = 0, strategy: str | None = None, gumbel_scale: float | None = None,
+                   topk: int | None = None) -> dict[str, Any]:
+    """The ``memory`` section: a bank of ``length`` rows of ``dim`` features in :data:`BANK_NAME`, read
+    with ``strategy``; ``length`` 0 is a model without memory (``dim``: its feature size, that of the
+    identity read; no bank file, strategy, gumbel scale or top-k)."""
+    enabled = length > 0
+    return {
+        "file": BANK_NAME if enabled else None,
+        "enabled": enabled,
+        "length": length,
+        "dim": dim,
+        "strategy": strategy if enabled else None,
+        "gumbel_scale": gumbel_scale if enabled else None,
+        "topk": topk if enabled else None,
+        "default_mode": DEFAULT_MEMORY_MODE,
+    }
+
+
+def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], memory: dict[str, Any],
+                   source_checkpoint: str, opset: int, versions: Mapping[str, str],
+                   image_features: str | None = None) -> dict[str, Any]:
+    """The manifest of a staged export: ``status`` staging, no verification yet, ``files`` the list of
+    the graphs' files and the bank (:func:`write_manifest` hashes them).
+
+    Args:
+        config: the network config (``MemPoseConfig.to_dict()``); the categories and the preprocessing
+            sizes are taken from it, so they agree with it as :data:`CONSISTENCY_RULES` demand.
+        graphs: graph name (:data:`GRAPH_NAMES`) -> its file and tensor specs.
+        memory: :func:`memory_section`.
+        source_checkpoint: the checkpoint's file name.
+        versions: package name -> version of what exported it.
+        image_features: the tensor where the encoder's image backbone ends (None: not found), for
+            backends that run the backbone in another precision.
+    """
+    return {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "status": STATUS_STAGING,  # STATUS_COMPLETE only in the exporter's one final write
+        "created_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "source_checkpoint": source_checkpoint,
+        "config": dict(config),
+        "categories": list(config["categories"]),
+        "preprocessing": preprocessing_section(config["image_size"], config["num_points"], config["sa_npoints"]),
+        "graphs": {name: graphs[name].to_dict() for name in GRAPH_NAMES},
+        "encoder_image_features": image_features,
+        "memory": memory,
+        "opset": opset,
+        "versions": dict(versions),
+        "files": [*(graphs[name].file for name in GRAPH_NAMES), *([memory["file"]] if memory["enabled"] else [])],
+        "verification": None,
+    }
 
 
 def write_manifest(directory: str | os.PathLike, data: dict[str, Any]) -> Path:
