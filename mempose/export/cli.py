@@ -13,8 +13,8 @@ import argparse
 import sys
 
 from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, positive_int, run_cli
+from mempose.eval.parity import DEFAULT_TEST_OBJECTS
 from mempose.export.exporter import DEFAULT_OPSET
-from mempose.export.quantize import DEFAULT_TEST_OBJECTS
 from mempose.model.checkpoint import CheckpointError
 
 PROG = "mempose-export"
