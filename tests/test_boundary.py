@@ -1,6 +1,6 @@
 """The torch-free boundary and the single home of the shared conventions.
 
-* Every torch-free module (all of ``mempose`` but training, export and the training ``Dataset``)
+* Every torch-free module (all of ``mempose`` but the model, training and export)
   imports in a fresh interpreter where torch, onnx and open3d cannot be imported, and asks for none
   of them while it imports.
 * No torch-free module imports ``mempose.model``, ``mempose.train`` or ``mempose.export``, at module
@@ -25,9 +25,9 @@ import mempose
 from mempose import conventions
 
 PACKAGE_DIR = Path(mempose.__file__).resolve().parent
-# What needs torch: these packages and modules; every other module of mempose must not.
+# What needs torch: these packages (the training Dataset is mempose.train.dataset); every other module
+# of mempose must not.
 TORCH_PACKAGES = ("mempose.model", "mempose.train", "mempose.export")
-TORCH_MODULES = ("mempose.data.dataset",)
 # Top-level modules a runtime-only install lacks.
 BLOCKED = ("torch", "onnx", "open3d")
 
@@ -44,7 +44,7 @@ def _is_within(name: str, prefixes: tuple[str, ...]) -> bool:
 
 
 def _needs_torch(name: str) -> bool:
-    return _is_within(name, TORCH_PACKAGES) or name in TORCH_MODULES
+    return _is_within(name, TORCH_PACKAGES)
 
 
 ALL_MODULES = {_module_name(path): path for path in sorted(PACKAGE_DIR.rglob("*.py"))}
@@ -60,7 +60,7 @@ def test_the_walk_finds_the_torch_free_modules_the_runtime_needs():
                  "mempose.eval.cli", "mempose.runtime.run", "mempose.runtime.predictor", "mempose.runtime.session",
                  "mempose.geometry.fps", "mempose.runtime.manifest"):
         assert name in TORCH_FREE, name
-    assert "mempose.model.memory" not in TORCH_FREE and "mempose.data.dataset" not in TORCH_FREE
+    assert "mempose.model.memory" not in TORCH_FREE and "mempose.train.dataset" not in TORCH_FREE
 
 
 # ------------------------------------------------------------------------------------------------
@@ -120,7 +120,7 @@ def test_the_blocker_really_blocks():
 
 
 # ------------------------------------------------------------------------------------------------
-# (b) no torch-free module imports training, export, the model or the training Dataset, anywhere
+# (b) no torch-free module imports training (the training Dataset included), export or the model, anywhere
 # ------------------------------------------------------------------------------------------------
 
 def imported_modules(module: str, source: str) -> list[tuple[int, str]]:

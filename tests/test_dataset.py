@@ -1,4 +1,4 @@
-"""mempose.data.dataset: items, determinism, runtime parity, inlier mask, canonicalisation, augmentation."""
+"""mempose.train.dataset: items, determinism, runtime parity, inlier mask, canonicalisation, augmentation."""
 from __future__ import annotations
 
 import math
@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from mempose.data.dataset import (
+from mempose.data.frames import read_nocs_frame
+from mempose.data.preprocess import REAL275, instance_inputs
+from mempose.train.dataset import (
     NocsTrainDataset,
     adjust_brightness,
     adjust_hue,
@@ -20,8 +22,6 @@ from mempose.data.dataset import (
     color_jitter,
     rgb_add_noise,
 )
-from mempose.data.frames import read_nocs_frame
-from mempose.data.preprocess import REAL275, instance_inputs
 
 H, W = 480, 640
 INTR = REAL275
@@ -239,7 +239,7 @@ def test_point_mask_with_hole_filling_is_mostly_inliers(data_root):
 
 def test_fallback_to_another_instance_and_frame(data_root, caplog):
     dataset = NocsTrainDataset(data_root, augment=False, intrinsics=INTR)
-    with caplog.at_level("INFO", logger="mempose.data.dataset"):
+    with caplog.at_level("INFO", logger="mempose.train.dataset"):
         for epoch in range(8):
             dataset.set_epoch(epoch)
             # frame 1: instance 2 has ~5 pixels, so the mug (instance 1) is always the sample

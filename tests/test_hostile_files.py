@@ -114,8 +114,8 @@ def test_mempose_run_hostile_segmentation_is_a_usage_error_before_the_model(tiny
 
 
 def test_training_dataset_refuses_a_hostile_label(rendered_frames, tmp_path, caplog):
-    from mempose.data.dataset import NocsTrainDataset
     from mempose.data.frames import FrameError
+    from mempose.train.dataset import NocsTrainDataset
 
     root = tmp_path / "train"
     stems = copy_frames(rendered_frames, root, 2)

@@ -10,10 +10,10 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from mempose.data.dataset import NocsTrainDataset
 from mempose.data.synth import main as synth_main
 from mempose.model.checkpoint import read_checkpoint
 from mempose.model.network import MemPose
+from mempose.train.dataset import NocsTrainDataset
 from mempose.train.trainer import TrainSettings, batch_stream, epoch_batches, train
 from mempose.train.trainer import main as train_main
 

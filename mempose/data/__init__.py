@@ -10,6 +10,6 @@
   frames and build the network's inputs, for training and the CPU runtime alike.
 
 Shared constants (categories, intrinsics, defaults) come from :mod:`mempose.conventions`. Every module
-here but :mod:`mempose.data.dataset` (the torch training ``Dataset``) is torch-free: NumPy, OpenCV and,
-at render time only, open3d (tests/test_boundary.py checks it).
+here is torch-free: NumPy, OpenCV and, at render time only, open3d (tests/test_boundary.py checks it);
+the torch training ``Dataset`` built on them is :mod:`mempose.train.dataset`.
 """

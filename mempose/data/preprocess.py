@@ -1,7 +1,7 @@
 """AG-Pose's per-instance preprocessing: crop, depth hole filling, point sampling, RGB normalisation.
 
 This module is the one definition of what the network sees, shared by training
-(:mod:`mempose.data.dataset`) and deployment (``mempose-run``), so that the two cannot drift apart.
+(:mod:`mempose.train.dataset`) and deployment (``mempose-run``), so that the two cannot drift apart.
 It uses NumPy and OpenCV only: the CPU runtime imports it and never imports torch.
 
 Conventions

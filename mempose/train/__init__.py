@@ -1,1 +1,2 @@
-"""mempose-train: training loop, schedule, checkpoints, exact resume, DDP."""
+"""mempose-train: training loop, schedule, checkpoints, exact resume, DDP; the training ``Dataset``
+(:mod:`mempose.train.dataset`)."""

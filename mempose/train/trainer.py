@@ -289,7 +289,7 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         raise ValueError(f"global batch {settings.batch} is not divisible by {world} ranks")
     model = build_model(settings).to(device)
     if dataset is None:
-        from mempose.data.dataset import NocsTrainDataset
+        from mempose.train.dataset import NocsTrainDataset
 
         dataset = NocsTrainDataset(settings.data, seed=settings.seed)
     model.train()
