@@ -55,7 +55,8 @@ def test_the_walk_finds_the_torch_free_modules_the_runtime_needs():
     # Guards the walk itself: these must be on the torch-free side (a typo in the rules above would
     # silently drop them).
     for name in ("mempose.conventions", "mempose.atomic", "mempose.safe_pickle", "mempose.entry_points",
-                 "mempose.cli_common", "mempose.data.frames", "mempose.data.preprocess", "mempose.data.detections",
+                 "mempose.cli_common", "mempose.data.frames", "mempose.data.segmentation",
+                 "mempose.data.preprocess", "mempose.data.detections",
                  "mempose.data.shapes", "mempose.data.synth", "mempose.memory_bank.bank", "mempose.eval.metrics",
                  "mempose.eval.cli", "mempose.runtime.run", "mempose.runtime.predictor", "mempose.runtime.session",
                  "mempose.geometry.fps", "mempose.runtime.manifest"):

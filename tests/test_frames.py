@@ -12,13 +12,13 @@ import pytest
 from fsguard import assert_unchanged, snapshot
 
 from mempose.data import frames as fr
+from mempose.data import segmentation
 from mempose.data.frames import (
     Frame,
     FrameError,
     Instance,
     decode_nocs_depth,
     find_nocs_frames,
-    find_segmentation_results,
     find_simple_frames,
     guess_nocs_intrinsics,
     read_nocs_coord,
@@ -26,6 +26,7 @@ from mempose.data.frames import (
     read_simple_frame,
 )
 from mempose.data.preprocess import CAMERA25, REAL275, Intrinsics
+from mempose.data.segmentation import find_segmentation_results
 
 H, W = 480, 640
 BOX_1 = (100, 150, 180, 250)  # bottle, instance 1: rows 100..179, cols 150..249
@@ -218,7 +219,7 @@ def test_segmentation_results_index_and_read(tmp_path, protocol, first):
     for k, stem in enumerate(("scene_1/0000", "scene_1/0001")):
         with open(seg_dir / f"results_test_scene_1_{k:04d}.pkl", "wb") as handle:
             pickle.dump(_seg_result(f"data/real/test/{stem}", first), handle, protocol=protocol)
-        assert fr._peek_image_path(seg_dir / f"results_test_scene_1_{k:04d}.pkl") == f"data/real/test/{stem}"
+        assert segmentation._peek_image_path(seg_dir / f"results_test_scene_1_{k:04d}.pkl") == f"data/real/test/{stem}"
     results = find_segmentation_results(seg_dir)
     assert sorted(dict.keys(results)) == ["real/test/scene_1/0000", "real/test/scene_1/0001"]
     # stems relative to .../real/test match on the trailing components

@@ -6,8 +6,9 @@
   NOCS maps and colour on the CPU with open3d's ``RaycastingScene`` and writes the NOCS file layout
   (``mempose-synth``).
 
-* :mod:`mempose.data.frames`, :mod:`mempose.data.preprocess` and :mod:`mempose.data.detections` read
-  frames and build the network's inputs, for training and the CPU runtime alike.
+* :mod:`mempose.data.frames`, :mod:`mempose.data.segmentation`, :mod:`mempose.data.preprocess` and
+  :mod:`mempose.data.detections` read frames and build the network's inputs, for training and the CPU
+  runtime alike.
 
 Shared constants (categories, intrinsics, defaults) come from :mod:`mempose.conventions`. Every module
 here is torch-free: NumPy, OpenCV and, at render time only, open3d (tests/test_boundary.py checks it);

@@ -33,11 +33,11 @@ from mempose.data.frames import (
     FrameError,
     check_simple_layout,
     find_nocs_frames,
-    find_segmentation_results,
     find_simple_frames,
     read_nocs_frame,
     read_simple_frame,
 )
+from mempose.data.segmentation import find_segmentation_results
 from mempose.runtime.outputs import (
     POSES_FILE,
     LineTally,
