@@ -267,7 +267,8 @@ def test_overwrite_clears_every_tool_output_and_nothing_else(tiny_model_dir, fra
     assert run_main(run_args(tiny_model_dir, frames, out, "--vis", "--update-memory")) == 0
     assert len(list((out / "results").glob("results_*.pkl"))) == 6 and len(list((out / "vis").glob("*.png"))) == 6
     user_files = {out / "notes.txt": "mine", out / "results" / "my_table.csv": "a,b",
-                  out / "vis" / "readme.md": "mine too", out / ".resume" / "mine": "x"}
+                  out / "vis" / "readme.md": "mine too", out / "vis" / "my_sketch.png": "not a frame's",
+                  out / ".resume" / "mine": "x"}
     for path, text in user_files.items():
         path.write_text(text)
     (out / "results" / ".results_000009.pkl.abc_123.tmp").write_bytes(b"left by a killed run")
@@ -276,7 +277,7 @@ def test_overwrite_clears_every_tool_output_and_nothing_else(tiny_model_dir, fra
     assert run_main(run_args(tiny_model_dir, one, out, "--vis", "--overwrite")) == 0
     assert len(strict_json_lines(out / "poses.jsonl")) == 1
     assert sorted(p.name for p in (out / "results").iterdir()) == ["my_table.csv", "results_000000.pkl"]
-    assert sorted(p.name for p in (out / "vis").iterdir()) == ["readme.md", "test__scene_1__0000.png"]
+    assert sorted(p.name for p in (out / "vis").iterdir()) == ["my_sketch.png", "readme.md", "test__scene_1__0000.png"]
     assert not (out / ".resume" / "memory_state.npz").exists()  # frozen this time: no memory checkpoint
     assert strict_json_file(out / "summary.json")["frames"] == 1
     assert {p: p.read_text() for p in user_files} == user_files

@@ -32,7 +32,7 @@ import tempfile
 import time
 import traceback
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -261,13 +261,34 @@ class OutLock:
         os.close(self.fd)
 
 
-def _written_here(folder: str, name: str) -> bool:
-    """Whether mempose-run writes a file called ``name`` in OUT's sub-folder ``folder`` ("" = OUT itself)."""
+def _written_here(folder: str, name: str, vis_names: frozenset[str] = frozenset()) -> bool:
+    """Whether mempose-run writes a file called ``name`` in OUT's sub-folder ``folder`` ("" = OUT itself).
+
+    In ``vis/`` only the PNGs named after a frame (``vis_names``) are the tool's: a user's own image there
+    is never taken for one.
+    """
     if folder == RESULTS_DIR:
         return RESULTS_NAME.fullmatch(name) is not None
     if folder == VIS_DIR:
-        return name.endswith(".png")
+        return name in vis_names
     return f"{folder}/{name}".lstrip("/") in SINGLE_OUTPUTS
+
+
+def _logged_frames(out_dir: Path) -> set[str]:
+    """The frame names in OUT/poses.jsonl (an earlier run drew its vis files under these names)."""
+    names: set[str] = set()
+    path = out_dir / POSES_FILE
+    if not path.is_file():
+        return names
+    with open(path, "rb") as handle:
+        for line in handle:
+            try:
+                record = json.loads(line)
+            except ValueError:  # a line cut by a kill
+                continue
+            if isinstance(record, dict) and isinstance(record.get("frame"), str):
+                names.add(record["frame"])
+    return names
 
 
 def _atomic_temp_of(name: str) -> str | None:
@@ -277,8 +298,12 @@ def _atomic_temp_of(name: str) -> str | None:
     return name[1:-len(".tmp")].rsplit(".", 1)[0]
 
 
-def tool_files(out_dir: Path) -> Iterator[Path]:
-    """Every file mempose-run has written in OUT (temporary files a kill left included), summary.json first."""
+def tool_files(out_dir: Path, names: Iterable[str] = ()) -> Iterator[Path]:
+    """Every file mempose-run has written in OUT (temporary files a kill left included), summary.json first.
+
+    ``names``: the frames of the run at hand; with the frames of OUT/poses.jsonl they name the vis files.
+    """
+    vis_names = frozenset(vis_path(out_dir, name).name for name in (*names, *_logged_frames(out_dir)))
     for name in SINGLE_OUTPUTS:
         path = out_dir / name
         if path.exists() or path.is_symlink():
@@ -292,8 +317,8 @@ def tool_files(out_dir: Path) -> Iterator[Path]:
                 if not entry.is_file(follow_symlinks=False):
                     continue
                 target = _atomic_temp_of(entry.name)
-                if target is not None and _written_here(folder, target) or \
-                        folder in (RESULTS_DIR, VIS_DIR) and _written_here(folder, entry.name):
+                if target is not None and _written_here(folder, target, vis_names) or \
+                        folder in (RESULTS_DIR, VIS_DIR) and _written_here(folder, entry.name, vis_names):
                     yield Path(entry.path)
 
 
@@ -396,16 +421,18 @@ def plan_output(out_dir: Path, settings: dict[str, Any], names: list[str], *, re
             raise UsageError(f"--resume: {out_dir} not found: nothing to continue")
         return plan_resume(out_dir, settings, names)
     if not overwrite:
-        earlier = next(tool_files(out_dir), None)
+        earlier = next(tool_files(out_dir, names), None)
         if earlier is not None:
             raise UsageError(f"{out_dir} holds outputs of an earlier run ({earlier.relative_to(out_dir)}); pass "
                              f"--overwrite to replace them, --resume to continue, or choose another --out")
     return None
 
 
-def clear_outputs(out_dir: Path) -> None:
-    """--overwrite: delete every file mempose-run wrote in OUT (summary.json first), nothing else."""
-    for path in list(tool_files(out_dir)):
+def clear_outputs(out_dir: Path, names: Iterable[str] = ()) -> None:
+    """--overwrite: delete every file mempose-run wrote in OUT, nothing else: summary.json first, poses.jsonl
+    last (it names the vis files, so a killed --overwrite can still find them)."""
+    paths = list(tool_files(out_dir, names))
+    for path in sorted(paths, key=lambda p: {SUMMARY_FILE: 0, POSES_FILE: 2}.get(p.name, 1)):
         path.unlink()
 
 
@@ -417,7 +444,7 @@ def prepare_resume(out_dir: Path, point: ResumePoint, names: list[str]) -> None:
     if poses.is_file():
         os.truncate(poses, point.offset)
     redone = {vis_path(out_dir, name).name for name in names[point.lines:]}
-    for path in list(tool_files(out_dir)):
+    for path in list(tool_files(out_dir, names)):
         result = RESULTS_NAME.fullmatch(path.name) if path.parent.name == RESULTS_DIR else None
         if (_atomic_temp_of(path.name) is not None or result is not None and int(result.group(1)) >= point.lines
                 or path.parent.name == VIS_DIR and path.name in redone):

@@ -377,7 +377,7 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
         prepare_resume(out_dir, resume, source.names)
     else:
         if args.overwrite:
-            clear_outputs(out_dir)
+            clear_outputs(out_dir, source.names)
         atomic_write_bytes(out_dir / SETTINGS_FILE, (strict_json(settings, indent=2) + "\n").encode())
     first = resume.lines if resume is not None else 0
     if checkpoint is not None:
