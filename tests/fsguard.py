@@ -3,12 +3,15 @@
 ``snapshot(root)`` records every path below ``root`` (files by size, mtime and sha256, symlinks by
 target, folders by presence); ``assert_unchanged(before, root)`` fails naming each path that appeared,
 vanished or changed. Tests import it as ``from fsguard import snapshot, assert_unchanged`` (pytest puts
-``tests/`` on ``sys.path``).
+``tests/`` on ``sys.path``). ``start_stuck_atomic_writer`` leaves a real atomic write half done, for the
+tests of what a killed write leaves behind.
 """
 from __future__ import annotations
 
 import hashlib
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 
@@ -45,3 +48,22 @@ def changes(before: dict[str, tuple], after: dict[str, tuple]) -> list[str]:
 def assert_unchanged(before: dict[str, tuple], root: str | os.PathLike) -> None:
     diff = changes(before, snapshot(root))
     assert not diff, "disk changed: " + "; ".join(diff[:20])
+
+
+_STUCK_WRITER = """
+import sys, time
+from mempose.atomic import atomic_write
+def write(handle):
+    handle.write(b"half a file")
+    handle.flush()
+    print("writing", flush=True)
+    time.sleep(600)
+atomic_write(sys.argv[1], write)
+"""
+
+
+def start_stuck_atomic_writer(target: str | os.PathLike) -> subprocess.Popen:
+    """A process inside ``mempose.atomic.atomic_write(target)`` with its temporary file written, asleep."""
+    writer = subprocess.Popen([sys.executable, "-c", _STUCK_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
+    assert writer.stdout.readline().strip() == "writing"
+    return writer

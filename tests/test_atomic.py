@@ -2,30 +2,12 @@
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 
 import numpy as np
+from fsguard import start_stuck_atomic_writer
 
 from mempose.atomic import atomic_write_bytes, temp_name_pattern
 from mempose.memory_bank import MemoryBank
-
-WRITER = """
-import sys, time
-from mempose.atomic import atomic_write
-def write(handle):
-    handle.write(b"half")
-    handle.flush()
-    print("writing", flush=True)
-    time.sleep(600)
-atomic_write(sys.argv[1], write)
-"""
-
-
-def start_writer(target):
-    writer = subprocess.Popen([sys.executable, "-c", WRITER, str(target)], stdout=subprocess.PIPE, text=True)
-    assert writer.stdout.readline().strip() == "writing"
-    return writer
 
 
 def temps(folder, target):
@@ -35,7 +17,7 @@ def temps(folder, target):
 
 def test_a_live_writer_keeps_its_temp_file_and_a_killed_one_loses_it(tmp_path):
     target = tmp_path / "bank.npz"
-    killed, live = start_writer(target), start_writer(target)
+    killed, live = start_stuck_atomic_writer(target), start_stuck_atomic_writer(target)
     try:
         killed.send_signal(signal.SIGKILL)
         killed.wait(timeout=60)

@@ -8,13 +8,11 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from fsguard import assert_unchanged, snapshot
+from fsguard import assert_unchanged, snapshot, start_stuck_atomic_writer
 
 from mempose.data.synth import main as synth_main
 from mempose.model.checkpoint import atomic_torch_save, read_checkpoint
@@ -165,26 +163,11 @@ def test_hostile_checkpoint_is_refused_unrun(synth_root, tmp_path, capsys):
         assert_unchanged(before, tmp_path)
 
 
-KILLED_WRITER = """
-import sys, time
-from mempose.atomic import atomic_write
-def write(handle):
-    handle.write(b"half a checkpoint")
-    handle.flush()
-    print("writing", flush=True)
-    time.sleep(600)
-atomic_write(sys.argv[1], write)
-"""
-
-
 def test_next_save_removes_the_temp_file_of_a_killed_save(tmp_path):
     target = tmp_path / "ckpt.pt"
-    writer = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(target)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert writer.stdout.readline().strip() == "writing"
-    finally:
-        writer.send_signal(signal.SIGKILL)
-        writer.wait(timeout=60)
+    writer = start_stuck_atomic_writer(target)
+    writer.send_signal(signal.SIGKILL)
+    writer.wait(timeout=60)
     (left,) = [p for p in tmp_path.iterdir()]
     assert left.name.startswith(".ckpt.pt.") and left.name.endswith(".tmp") and not target.exists()
     # near misses of the pattern, which are not the temp files of this target: kept

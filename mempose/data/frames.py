@@ -48,7 +48,7 @@ from mempose.conventions import (
     nocs_category,
 )
 from mempose.data.detections import DetectionError, read_detections
-from mempose.data.preprocess import depth_to_metres
+from mempose.data.preprocess import depth_to_metres, mask_bbox
 from mempose.errors import MemPoseError
 from mempose.safe_pickle import DataPickleError, load_data_pickle
 
@@ -314,12 +314,6 @@ def _check_same_size(parts: Sequence[tuple[Path, np.ndarray]]) -> None:
         raise FrameError(f"{root}: frames of mismatching sizes (HxW): {listing}")
 
 
-def _mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    return int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1
-
-
 def _load_pickle(path: Path, what: str) -> Any:
     if not path.is_file():
         raise FrameError(f"{path}: missing {what} file")
@@ -465,7 +459,7 @@ def _instances_from_meta(path: Path, instance_mask: np.ndarray) -> list[Instance
         if class_id == 0 or instance_id not in present or instance_id == 0:
             continue
         category = _category_name(class_id, path)
-        instances.append(Instance(instance_id, category, _mask_bbox(instance_mask == instance_id), 1.0))
+        instances.append(Instance(instance_id, category, mask_bbox(instance_mask == instance_id), 1.0))
     return instances
 
 
@@ -808,7 +802,7 @@ def read_simple_frame(
             warnings.append(f"{mask_path.relative_to(root).as_posix()}: instance id {instance_id} has no label "
                             f"in {label_names}; skipped")
             continue
-        bbox = _mask_bbox(instance_mask == instance_id)
+        bbox = mask_bbox(instance_mask == instance_id)
         instances.append(Instance(instance_id, labels[instance_id], bbox, 1.0))
     return Frame(path=name, rgb=rgb, depth_m=depth_m, instance_mask=instance_mask, instances=instances,
                  intrinsics=intrinsics, gt=None, warnings=warnings, depth_scale=depth_scale, files=files)
@@ -835,7 +829,7 @@ def _instances_from_detections(
     for number, detection in enumerate(detections, start=1):
         masks[number] = detection.mask
         combined[detection.mask] = number
-        bbox = _mask_bbox(detection.mask) if detection.mask.any() else (0, 0, 0, 0)
+        bbox = mask_bbox(detection.mask) or (0, 0, 0, 0)
         instances.append(Instance(number, known.get(detection.category.lower(), detection.category), bbox,
                                   detection.score))
     return instances, masks, combined

@@ -45,6 +45,7 @@ __all__ = [
     "fill_missing_depth",
     "grid_choose_idx",
     "instance_inputs",
+    "mask_bbox",
     "normalise_rgb",
     "prepare_depth",
     "sample_pixels",
@@ -71,6 +72,15 @@ CAMERA25 = CAMERA25_INTRINSICS
 
 
 # --------------------------------------------------------------------------------------------- crop
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Tight box ``(y1, x1, y2, x2)`` (exclusive ends) of a mask's nonzero pixels; None for an empty mask."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1
+
+
 def square_crop_box(bbox_y1x1y2x2: Sequence[float], image_hw: Sequence[int] = (480, 640)) -> tuple[int, int, int, int]:
     """AG-Pose's square crop window (``get_bbox``) around an object box.
 

@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mempose.conventions import Backend, Intrinsics, MemoryMode, Precision
-from mempose.data.preprocess import InstanceError, depth_to_metres, instance_inputs, prepare_depth
+from mempose.data.preprocess import InstanceError, depth_to_metres, instance_inputs, mask_bbox, prepare_depth
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
@@ -95,14 +95,6 @@ def pose_matrices(rotation: np.ndarray, translation: np.ndarray, size: np.ndarra
     scaled = rigid.copy()
     scaled[:3, :3] = rotation * float(np.linalg.norm(size))
     return rigid, scaled
-
-
-def _mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    return int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1
 
 
 class Predictor:
@@ -303,7 +295,7 @@ class Predictor:
         poses: list[ObjectPose] = []
         ready: list[tuple[ObjectPose, dict[str, Any]]] = []
         for item in items:
-            bbox = item.bbox if item.bbox is not None else _mask_bbox(item.mask)
+            bbox = item.bbox if item.bbox is not None else mask_bbox(item.mask)
             pose = ObjectPose(str(item.category), int(item.instance_id), float(item.score),
                               None if bbox is None else tuple(int(v) for v in bbox), timing_ms=timing)
             poses.append(pose)
