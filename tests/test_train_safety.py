@@ -86,11 +86,21 @@ def test_resume_refuses_a_checkpoint_it_cannot_continue(trained, synth_root, tmp
             "was trained with --batch 2 but this run asks for 4")
     refused(train_args(synth_root, out, "--resume", "--seed", "7"), tmp_path, capsys, "--seed 0")
     refused(train_args(synth_root, out, "--resume", "--max-lr", "1e-3"), tmp_path, capsys, "--max-lr")
+    # No --schedule-iters at the start means a schedule as long as --iters (2): another length is refused.
+    refused(train_args(synth_root, out, "--resume", "--schedule-iters", "8"), tmp_path, capsys,
+            "was trained with --schedule-iters 2 but this run asks for 8")
     fresh = tmp_path / "fresh.pt"  # mempose-init output: weights but no optimizer state
     assert init_main(["--preset", "tiny", "--out", str(fresh)]) == 0
     capsys.readouterr()
     refused(train_args(synth_root, fresh, "--resume"), tmp_path, capsys,
             "has no 'optimizer'; start from it with --init")
+
+
+def test_resume_may_name_the_schedule_length_the_run_started_with(trained, synth_root, tmp_path):
+    out = tmp_path / "ckpt.pt"
+    shutil.copy(trained, out)
+    assert train_main(train_args(synth_root, out, "--resume", "--schedule-iters", "2", iters=3)) == 0
+    assert read_checkpoint(out)["train_meta"]["iterations"] == 3
 
 
 def test_resume_with_no_checkpoint_yet_starts_fresh(synth_root, tmp_path):

@@ -41,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch", type=int, default=defaults.batch, help="global batch size (split over ranks)")
     parser.add_argument("--out", required=True, help="checkpoint to write (atomically, periodically)")
     parser.add_argument("--resume", action="store_true",
-                        help="continue the run saved in --out (same network, batch, seed, learning rates and "
-                             "cycles; --iters may grow); when --out does not exist yet, start from the beginning")
+                        help="continue the run saved in --out (same network, batch, seed, learning rates, "
+                             "cycles and schedule length; --iters may grow); when --out does not exist yet, start "
+                             "from the beginning")
     parser.add_argument("--overwrite", action="store_true",
                         help="train from the start over an existing --out (only a MemPose checkpoint) and --log")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of batch order and augmentation")

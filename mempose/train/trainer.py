@@ -270,10 +270,24 @@ def check_resumable(payload: dict[str, Any], path: Path, config: MemPoseConfig, 
         saved = json.loads(meta.get("settings", "{}"))
     except (TypeError, ValueError):
         saved = {}
+    if not isinstance(saved, dict):
+        return
     for name in RESUME_SETTINGS:
-        if isinstance(saved, dict) and name in saved and saved[name] != getattr(settings, name):
-            raise TrainUsageError(f"{path}: was trained with {flag(name)} {saved[name]} but this run asks for "
-                                  f"{getattr(settings, name)}; --resume needs the same value")
+        if name == "schedule_iters":
+            # Compared by the saved run's effective length (no --schedule-iters means its --iters), so a
+            # run started with --iters 4000 continues with --schedule-iters 4000. Without the flag the
+            # saved scheduler goes on with its own cycles, which is how --iters may grow.
+            if settings.schedule_iters is None or "iters" not in saved:
+                continue
+            saved_value = saved.get("schedule_iters") or saved["iters"]
+            value = settings.schedule_iters
+        elif name in saved:
+            saved_value, value = saved[name], getattr(settings, name)
+        else:
+            continue
+        if saved_value != value:
+            raise TrainUsageError(f"{path}: was trained with {flag(name)} {saved_value} but this run asks for "
+                                  f"{value}; --resume needs the same value")
 
 
 def check_log_path(log: str, settings: TrainSettings) -> None:
