@@ -15,7 +15,7 @@ from test_run import read_jsonl
 from mempose.data.synth import main as synth_main
 from mempose.eval.parity import rendered_test_batches, rotation_angle_deg_chord
 from mempose.export.cli import main as export_main
-from mempose.export.quantize import quantize_model_dir
+from mempose.export.quantize import FP32_SCOPE_LADDER, quantize_model_dir
 from mempose.runtime.cli import main as run_main
 from mempose.runtime.manifest import MANIFEST_NAME, ManifestError, load_manifest, sha256_of, write_manifest
 from mempose.runtime.session import PoseSession
@@ -158,13 +158,44 @@ def test_failed_check_removes_the_int8_graphs_unless_forced(int8_dir, tmp_path):
     assert (plain / MANIFEST_NAME).read_text() == before
     PoseSession(plain)
 
+    # every rung of the ladder was tried, each with more of the encoder in fp32
+    assert [a["fp32_scopes"] for a in report.attempts] == [list(rung) for rung in FP32_SCOPE_LADDER]
+    assert not any(a["passed"] for a in report.attempts)
+
     forced = quantize_model_dir(plain, objects=4, rotation_tol_deg=0.0, translation_tol_cm=0.0, force=True,
                                 log=lambda _: None)
     assert not forced.passed and forced.kept and forced.files == ["encoder.int8.onnx"]
     int8 = load_manifest(plain).int8
     assert int8["passed"] is False and int8["accuracy"]["criterion"]["rotation_deg"] == 0.0
+    assert int8["options"]["fp32_scopes"] == list(FP32_SCOPE_LADDER[-1])  # forced: the last rung is kept
+    assert len(int8["attempts"]) == len(FP32_SCOPE_LADDER)
     with pytest.warns(UserWarning, match="failed the export's accuracy check"):
         PoseSession(plain, precision="int8")
+
+
+def test_a_failing_rung_is_quantized_again_with_more_of_the_encoder_in_fp32(int8_dir, tmp_path):
+    """The ladder on the shipped model: everything quantized, then the last rung. A rotation tolerance
+    between the two rungs' largest errors (measured first) fails the first and passes the second."""
+    plain = fp32_only_copy(int8_dir[0], tmp_path / "plain")
+    encoder = onnx.load(str(plain / "encoder.onnx"))
+    ladder = ((), FP32_SCOPE_LADDER[-1])
+    probe = quantize_model_dir(plain, objects=6, rotation_tol_deg=0.0, translation_tol_cm=0.0,
+                               log=lambda _: None, ladder=ladder)
+    everything, most_fp32 = (a["rotation_deg_max"] for a in probe.attempts)
+    assert most_fp32 < everything  # quantizing less of the encoder stays closer to fp32
+    lines: list[str] = []
+    report = quantize_model_dir(plain, objects=6, rotation_tol_deg=(everything + most_fp32) / 2,
+                                translation_tol_cm=100.0, min_fraction=1.0, log=lines.append, ladder=ladder)
+    assert report.passed and report.kept
+    assert [a["passed"] for a in report.attempts] == [False, True]
+    assert "trying again with /point_branch/ /aggregation/ /keypoint_detector/ also in fp32" in "\n".join(lines)
+    int8 = load_manifest(plain).int8
+    assert int8["options"]["fp32_scopes"] == list(FP32_SCOPE_LADDER[-1]) and int8["attempts"] == report.attempts
+    # the kept graph has every MatMul of those scopes in fp32, and still quantizes the image branch
+    kept = onnx.load(str(plain / "encoder.int8.onnx"))
+    scoped = {n.name for n in encoder.graph.node if n.op_type == "MatMul" and n.name.startswith(FP32_SCOPE_LADDER[-1])}
+    assert scoped and scoped <= {n.name for n in kept.graph.node if n.op_type == "MatMul"}
+    assert any(n.op_type == "MatMulInteger" for n in kept.graph.node)
 
 
 def test_mempose_run_with_int8_graphs(int8_dir, tmp_path):
