@@ -1,7 +1,7 @@
 """Speed of torch eager vs the ONNX pipeline on the same inputs, measured in one process.
 
     python benchmarks/fps.py [--preset vits14|resnet18|tiny] [--checkpoint CKPT] [--objects K]
-                             [--frames F] [--threads T] [--int8] [--openvino] [--json OUT]
+                             [--frames F] [--threads T] [--int8] [--openvino] [--json OUT [--overwrite]]
 
 Prints a markdown table and writes JSON. What every number includes:
 
@@ -29,6 +29,9 @@ Prints a markdown table and writes JSON. What every number includes:
   (``Runner.process``: read the PNGs, preprocess every object, FPS, encoder, memory update, memory
   read, pose head, postprocess = poses, results pickle and poses.jsonl line written and fsynced),
   fp32, frozen memory; ``objects_per_frame`` says how many objects those frames hold.
+  ``ms_per_frame_int8`` / ``stages_ms_int8``: the same frames with the int8 session (``--int8``).
+  ``outside_graphs_share``: per precision, the median over frames of (preprocess, which includes
+  reading the files, + sampling + postprocess, which includes writing) / the whole frame.
   ``stages_ms_update`` is the same with the updating memory (update before read);
   ``memory_share_update`` = (memory update + read) / whole frame in that mode.
 * ``encoder_gflop_per_object``: MatMul/Gemm/Conv FLOPs of ``encoder.onnx`` counted from one real run
@@ -61,6 +64,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -97,6 +101,9 @@ ENCODER_BRANCHES = {"image_branch": "image", "point_branch": "point", "keypoint_
                     "aggregation": "aggregation"}
 OTHER_BRANCH = "other"
 ENCODER_GRAPHS = {"onnx_fp32": "encoder.onnx", "onnx_int8": "encoder.int8.onnx"}
+# The per-frame work outside the graphs (Runner stages: preprocess includes reading the files,
+# postprocess writing the outputs)
+OUTSIDE_GRAPH_STAGES = ("preprocess", "sampling", "postprocess")
 
 
 def _timed(fn) -> float:
@@ -307,6 +314,14 @@ def median_ms(values: list[float]) -> float:
     return float(np.median(values)) * 1e3
 
 
+def outside_graphs_share(frame_seconds: list[float], stage_ms: dict[str, list[float]]) -> float:
+    """Median over frames of (reading + preprocessing + sampling + writing) / the whole frame."""
+    if any(len(stage_ms[s]) != len(frame_seconds) for s in OUTSIDE_GRAPH_STAGES):
+        raise RuntimeError("a benchmark frame failed (its stages were not timed)")
+    outside = np.sum([stage_ms[s] for s in OUTSIDE_GRAPH_STAGES], axis=0)
+    return float(np.median(outside / (np.asarray(frame_seconds) * 1e3)))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -318,8 +333,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--openvino", action="store_true", help="also time the OpenVINO backend")
     parser.add_argument("--accuracy-objects", type=int, default=32,
                         help="rendered objects on which int8 / bf16 poses are compared with fp32 (0: skip)")
-    parser.add_argument("--json", default=None)
+    parser.add_argument("--json", default=None, help="write the numbers here (benchmarks/targets.py reads them)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     args = parser.parse_args(argv)
+    if args.json and Path(args.json).exists() and not args.overwrite:  # before any work
+        print(f"fps.py: --json {args.json} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
     configure_global_pool(args.threads)  # before the export's own checks open sessions
 
@@ -380,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     k = args.objects
     fp32 = sessions["onnx_fp32"]
     frame_s, frame_stages, counts = whole_frames(fp32, data_dir, work / "run", args.frames)
+    int8_frames = (whole_frames(sessions["onnx_int8"], data_dir, work / "run_int8", args.frames)
+                   if "onnx_int8" in sessions else None)
     update_session = PoseSession(report.out_dir, threads=args.threads, memory_mode="update", **UNVERIFIED)
     frame_s_upd, frame_stages_upd, _ = whole_frames(update_session, data_dir, work / "run_update", args.frames)
 
@@ -421,6 +442,13 @@ def main(argv: list[str] | None = None) -> int:
         "objects_per_frame": counts["objects"] / max(1, counts["frames"]),
         "stages_ms": {s: float(np.median(v)) for s, v in frame_stages.items() if v},
         "stages_ms_update": {s: float(np.median(v)) for s, v in frame_stages_upd.items() if v},
+        "ms_per_frame_int8": median_ms(int8_frames[0]) if int8_frames else None,
+        "stages_ms_int8": ({s: float(np.median(v)) for s, v in int8_frames[1].items() if v}
+                           if int8_frames else None),
+        "outside_graphs_stages": list(OUTSIDE_GRAPH_STAGES),
+        "outside_graphs_share": {name: outside_graphs_share(*frames[:2])
+                                 for name, frames in (("onnx_fp32", (frame_s, frame_stages)),
+                                                      ("onnx_int8", int8_frames)) if frames},
         "memory_share_update": (float(np.median(frame_stages_upd["memory_update"]))
                                 + float(np.median(frame_stages_upd["memory_read"]))) / total_upd,
         "batch_stages_ms": {name: {s: float(np.median([st[s] for st in stage_list])) for s in stage_list[0]}
@@ -468,6 +496,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nwhole frame (mempose-run path, fp32, frozen): {result['ms_per_frame']:.1f} ms = "
           f"{result['frames_per_second']:.2f} FPS at {result['objects_per_frame']:.2f} objects/frame")
     print("stages (median ms per frame): " + ", ".join(f"{s} {v:.1f}" for s, v in result["stages_ms"].items()))
+    if int8_frames:
+        print(f"whole frame, int8: {result['ms_per_frame_int8']:.1f} ms; stages: "
+              + ", ".join(f"{s} {v:.1f}" for s, v in result["stages_ms_int8"].items()))
+    print("work outside the graphs (" + " + ".join(OUTSIDE_GRAPH_STAGES) + ") per frame: "
+          + ", ".join(f"{CONTENDERS[n]} {100 * v:.1f} %" for n, v in result["outside_graphs_share"].items()))
     print(f"updating memory: update + read = {100 * result['memory_share_update']:.2f} % of the frame")
     print(f"encoder: {result['encoder_gflop_per_object']:.2f} GFLOP/object counted, "
           f"{result['encoder_gflops_achieved']:.0f} GFLOP/s achieved = "
@@ -513,6 +546,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{trans['median']:.4f} / {trans['max']:.4f} | {100 * acc['fraction_within']:.1f} % |")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    shutil.rmtree(work)  # this run's own mkdtemp folder: the export, the frames, the profiles
     return 0
 
 

@@ -63,3 +63,33 @@ def test_fps_benchmark_writes_every_reported_key(tmp_path):
     stages = result["per_frame_stages"]
     assert stages["identical"] is True and stages["frames"] >= 2
     assert all(math.isfinite(ms) and ms > 0 for ms in stages["ms"].values())
+    # whole frames with the int8 graphs too, and the share of the work outside the graphs
+    assert result["ms_per_frame_int8"] > 0 and set(result["stages_ms_int8"]) == set(result["stages_ms"])
+    for share in result["outside_graphs_share"].values():
+        assert 0 < share < 1
+    outside = sum(result["stages_ms"][s] for s in result["outside_graphs_stages"])
+    assert outside < result["ms_per_frame"]
+
+    # benchmarks/targets.py over two runs (here the same file twice: its spread is zero)
+    table = _script("targets.py", str(out), str(out))
+    assert "2 fps.py runs" in table and "| onnxruntime int8 |" in table
+    speedup = result["onnx_int8_speedup_vs_torch"]
+    verdict = "yes (2 of 2 runs)" if speedup >= 4.0 else "no (0 of 2 runs)"
+    assert f"| int8 pipeline vs torch eager fp32 | at least 4.00x | {speedup:.2f}x, {speedup:.2f}x | {verdict} |" in table
+    share = result["outside_graphs_share"]["onnx_int8"]
+    assert f"{100 * share:.1f} %, {100 * share:.1f} %" in table
+    assert "| process start to first pose | at most 1.50s |" in table
+
+    # fps.py never replaces an existing --json unasked; it refuses before any work
+    before = out.read_bytes()
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), "--json", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 2 and "exists; pass --overwrite" in done.stderr and out.read_bytes() == before
+
+
+def test_targets_refuses_what_is_not_an_fps_result(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "targets.py"), str(bad),
+                           str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not an fps.py JSON result" in done.stderr
