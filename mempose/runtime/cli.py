@@ -4,7 +4,7 @@
                 [--save-memory PATH] [--vis] [--intrinsics fx,fy,cx,cy | --camera FILE]
                 [--depth-scale M] [--max-depth M] [--segmentation SEG_DIR | --detections DET_DIR]
                 [--layout auto|nocs|simple|housecat6d|wild6d]
-                [--overwrite | --resume] [--threads N] [--strict]
+                [--overwrite | --resume] [--threads N] [--strict] [--no-prefetch]
                 [--backend onnxruntime|openvino] [--precision fp32|int8|bf16] [--seed S]
                 [--max-batch N] [--max-pixels N] [--allow-unverified]
 
@@ -258,6 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "bf16: the image backbone in bfloat16 (--backend openvino, a CPU with AMX or "
                              "AVX512-BF16); choices: %(choices)s")
     parser.add_argument("--strict", action="store_true", help="stop at the first failed frame")
+    parser.add_argument("--no-prefetch", action="store_true",
+                        help="read each frame only once the previous one is done (default: the next frame's "
+                             "files are read and decoded in a background thread while a frame is posed, "
+                             "one frame ahead; the outputs are the same)")
     masks = parser.add_mutually_exclusive_group()
     masks.add_argument("--segmentation", default=None,
                        help="folder of NOCS results_*.pkl test-time masks (NOCS layout)")
@@ -401,6 +405,8 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
     start = time.perf_counter()
     interrupted: Interrupted | None = None
     try:
+        if not args.no_prefetch:
+            runner.read_ahead(first)  # runner.close() below stops it (a frame read ahead is dropped)
         for index in range(first, len(source.names)):
             name = source.names[index]
             record = runner.process(index, name)

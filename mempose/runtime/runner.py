@@ -61,6 +61,7 @@ from mempose.runtime.outputs import (
     vis_path,
 )
 from mempose.runtime.predictor import STAGES, InstanceMask, Predictor
+from mempose.runtime.prefetch import ReadAhead
 from mempose.runtime.session import PoseSession
 
 DETECTIONS_SUFFIX = ".json"  # DIR/<frame name>.json (mempose.data.detections)
@@ -278,7 +279,9 @@ class Runner:
     its checkpoint are written.
 
     Timing per frame (``timing_ms``, the stages of :data:`~mempose.runtime.predictor.STAGES`):
-    ``preprocess`` includes reading the frame's files, ``postprocess`` writing its outputs.
+    ``preprocess`` includes getting the frame, ``postprocess`` writing its outputs. Getting the frame is
+    reading its files, or after :meth:`read_ahead` the time this thread waited for the background read
+    (what the frame cost the loop: the rest of its read overlapped the frame before).
     """
 
     def __init__(self, predictor: Predictor | PoseSession, source: FrameSource, out_dir: Path, vis: bool,
@@ -293,12 +296,32 @@ class Runner:
         self.checkpoint = checkpoint
         self.signals = signals
         self.poses_file = open(out_dir / POSES_FILE, "a" if append else "w")
+        self.reader: ReadAhead[Frame] | None = None  # read_ahead's background reads
         self.timings: dict[str, list[float]] = {s: [] for s in STAGES}
         self.frame_seconds: list[float] = []
         self.timed_statuses: list[str] = []  # status of each frame in frame_seconds
         self.counts = {"frames": 0, "frames_failed": 0, "objects": 0, "objects_failed": 0, "warnings": 0}
 
+    def read_ahead(self, first: int) -> None:
+        """From now on :meth:`process` takes the frames ``source.names[first:]``, in order, from a background
+        thread that reads the next one while a frame is posed (:class:`~mempose.runtime.prefetch.ReadAhead`)."""
+        self.reader = ReadAhead(self.source.read, self.source.names[first:])
+
+    def read_frame(self, name: str) -> Frame:
+        """The frame ``name``: read here, or the read-ahead's next (its read's exception raised here)."""
+        if self.reader is None:
+            return self.source.read(name)
+        _, frame = next(self.reader)
+        if isinstance(frame, BaseException):
+            try:
+                raise frame
+            finally:
+                del frame  # else the exception's traceback holds this local and so itself (a cycle)
+        return frame
+
     def close(self) -> None:
+        if self.reader is not None:
+            self.reader.close()
         self.poses_file.close()
 
     def write_line(self, record: dict[str, Any]) -> None:
@@ -323,12 +346,14 @@ class Runner:
         return self.seed, zlib.crc32(os.fsencode(name))  # the name as the file system has it (non-UTF-8 names too)
 
     def process(self, index: int, name: str) -> dict[str, Any]:
+        if self.reader is not None and self.reader.next_name != name:  # a caller's bug, not a frame's error
+            raise RuntimeError(f"{name!r} asked for, but {self.reader.next_name!r} is read ahead: frames out of order")
         start = time.perf_counter()
         timing = {s: 0.0 for s in STAGES}
         record: dict[str, Any] = {"frame": name, "status": "ok", "error": None, "files": {}, "intrinsics": None,
                                   "depth_scale": None, "warnings": [], "timing_ms": timing, "objects": []}
         try:
-            frame = self.source.read(name)
+            frame = self.read_frame(name)
             record.update(files={role: self.source.relative(path) for role, path in frame.files.items()},
                           intrinsics=frame.intrinsics.to_dict(), depth_scale=frame.depth_scale,
                           warnings=list(frame.warnings))
@@ -412,6 +437,7 @@ class Runner:
             "seconds": round(seconds, 3),
             "fps": round(timed_ok / frame_seconds, 3) if timed_ok and frame_seconds else 0.0,
             "median_ms": {s: round(float(np.median(v)), 3) if v else None for s, v in self.timings.items()},
-            "fps_definition": "successful frames / summed per-frame wall time (read, preprocess, all graphs, "
-                              "memory, postprocess, writing outputs), after session creation",
+            "fps_definition": "successful frames / summed per-frame wall time (read, or the wait for the frame "
+                              "read ahead in the background, preprocess, all graphs, memory, postprocess, "
+                              "writing outputs), after session creation",
         }
