@@ -310,3 +310,72 @@ def test_cosine_to_neighbours_equals_normalised_copies(d_model):
     zero_row = twin_query_grad[0, 3]
     torch.testing.assert_close(query_grad[0, 3], zero_row, atol=1e-5 * float(zero_row.abs().max()), rtol=0)
     assert float(out[0, 3].abs().max()) == 0.0  # zero query: cosine 0, as F.normalize gives
+
+
+# ----------------------------------------------------------------------------- restructured forms
+
+
+def _neighbour_feats_plain(block: GAFABlock, point_feats, knn_idx, nbr_offsets):
+    """The plain form (the twin): ``nbr_feat_mlp(cat([gathered point feats, nbr_pos_mlp(offsets)]))``."""
+    gathered = _gather_rows(point_feats, knn_idx)
+    return block.nbr_feat_mlp(torch.cat([gathered, block.nbr_pos_mlp(nbr_offsets)], dim=-1))
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_neighbour_feats_equal_plain_form(dtype, tol):
+    """Values and (float64) gradients of the Gemm form of the neighbour MLPs equal the plain form's."""
+    torch.manual_seed(12)
+    block = GAFABlock(d_model=64, k=16, pos_hidden=16).to(dtype)
+    kpt_feats, keypoints, point_feats, points = (t.to(dtype) for t in _inputs(2, 96, 1024, 64, seed=12))
+    knn_idx = _knn_indices(keypoints, points, block.k)
+    nbr_offsets = keypoints.unsqueeze(2) - _gather_rows(points, knn_idx)
+    results = []
+    for form in (GAFABlock._neighbour_feats, _neighbour_feats_plain):
+        feats = point_feats.clone().requires_grad_(True)
+        out = form(block, feats, knn_idx, nbr_offsets)
+        block.zero_grad()
+        (out * torch.linspace(-1, 1, out.shape[-1], dtype=dtype)).sum().backward()
+        results.append((out.detach(), feats.grad, [p.grad.clone() for p in block.parameters() if p.grad is not None]))
+    (out, feat_grad, grads), (twin_out, twin_feat_grad, twin_grads) = results
+    assert out.shape == (2, 96, 16, 64) and torch.isfinite(out).all()
+    torch.testing.assert_close(out, twin_out, atol=tol, rtol=0)
+    if dtype == torch.float64:
+        torch.testing.assert_close(feat_grad, twin_feat_grad, atol=1e-10, rtol=0)
+        assert len(grads) == len(twin_grads) > 0
+        for got, expected in zip(grads, twin_grads):
+            torch.testing.assert_close(got, expected, atol=1e-9, rtol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_one_search_serves_every_k(dtype):
+    """GAFA searches once for its largest k: the first k of those are each block's own k nearest."""
+    _, keypoints, _, points = (t.to(dtype) for t in _inputs(2, 96, 1024, 8, seed=13))
+    nearest = _knn_indices(keypoints, points, 32)
+    for k in (1, 16, 32):
+        assert torch.equal(nearest[..., :k], _knn_indices(keypoints, points, k))
+
+
+def test_block_matches_naive_reference_float64():
+    """The whole block in float64 against the vector-by-vector twin, to float64 rounding."""
+    torch.manual_seed(14)
+    block = GAFABlock(d_model=8, k=3, pos_hidden=4).eval()
+    _randomise_bn_stats(block, seed=14)
+    block = block.double()
+    inputs = [t.double() for t in _inputs(batch=2, num_kpts=5, num_points=12, d_model=8, seed=14)]
+    with torch.no_grad():
+        got = block(*inputs)
+    np.testing.assert_allclose(got.numpy(), naive_gafa_block(block, *inputs), atol=1e-10, rtol=0)
+
+
+def test_gafa_equals_blocks_with_own_search_float64():
+    torch.manual_seed(15)
+    gafa = GeometricAwareFeatureAggregation(d_model=16, ks=(3, 5), pos_hidden=8).eval()
+    _randomise_bn_stats(gafa, seed=15)
+    gafa = gafa.double()
+    kpt_feats, keypoints, point_feats, points = (t.double() for t in _inputs(2, 6, 30, 16, seed=15))
+    with torch.no_grad():
+        out = gafa(kpt_feats, keypoints, point_feats, points)
+        manual = kpt_feats
+        for block in gafa.blocks:
+            manual = block(manual, keypoints, point_feats, points)
+    torch.testing.assert_close(out, manual, atol=1e-12, rtol=0)

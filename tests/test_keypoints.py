@@ -6,7 +6,9 @@ import inspect
 import math
 
 import numpy as np
+import pytest
 import torch
+import torch.nn.functional as F
 from onnx_helpers import export_and_open
 
 from mempose.model.keypoints import (
@@ -311,3 +313,103 @@ def test_detector_onnx_parity():
         for name, got, ref in zip(outputs, gots, refs):
             assert got.shape == tuple(ref.shape), name
             np.testing.assert_allclose(got, ref.numpy(), atol=1e-4, err_msg=name)
+
+
+# ----------------------------------------------------------------------------- restructured forms
+
+
+def _cosine_heatmap_outer_norms(queries, point_feats, temperature, eps):
+    """The form cosine_heatmap had (the twin): outer product of the norms, + eps, two divisions."""
+    query_norm = torch.linalg.vector_norm(queries, dim=-1, keepdim=True)
+    point_norm = torch.linalg.vector_norm(point_feats, dim=-1, keepdim=True)
+    dots = torch.matmul(queries, point_feats.transpose(1, 2))
+    cosine = dots / (torch.matmul(query_norm, point_norm.transpose(1, 2)) + eps)
+    return torch.softmax(cosine / temperature, dim=-1)
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_cosine_heatmap_equals_outer_norm_form(dtype, tol):
+    """Values and (float64) gradients; with a zero point feature and a zero query (eps only)."""
+    gen = torch.Generator().manual_seed(11)
+    queries = torch.randn(2, 96, 64, generator=gen, dtype=dtype)
+    point_feats = _realistic_point_feats(2, 1024, 64, gen).to(dtype)
+    point_feats[0, 7] = 0.0
+    queries[1, 3] = 0.0
+    results = []
+    for form in (cosine_heatmap, _cosine_heatmap_outer_norms):
+        q, f = queries.clone().requires_grad_(True), point_feats.clone().requires_grad_(True)
+        out = form(q, f, 0.1, HEATMAP_EPS)
+        (out * torch.linspace(-1, 1, out.shape[-1], dtype=dtype)).sum().backward()
+        results.append((out.detach(), q.grad, f.grad))
+    (out, q_grad, f_grad), (twin_out, twin_q_grad, twin_f_grad) = results
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, twin_out, atol=tol, rtol=0)
+    if dtype == torch.float64:
+        torch.testing.assert_close(q_grad, twin_q_grad, atol=1e-10, rtol=1e-10)
+        torch.testing.assert_close(f_grad, twin_f_grad, atol=1e-10, rtol=1e-10)
+
+
+def _cross_attend_split_kv(block: AttnBlock, normed, point_feats_t):
+    """The form AttnBlock._cross_attend had (the twin): one (B, 2C, N) key/value product with both
+    biases, a Split, the 1 / sqrt(d) scale on the scores, the value bias on every value."""
+    mha = block.cross_attn
+    batch, num_queries, width = normed.shape
+    heads = mha.num_heads
+    head_dim = width // heads
+    weight, bias = mha.in_proj_weight, mha.in_proj_bias
+    query = F.linear(normed, weight[:width], bias[:width])
+    query = query.reshape(batch, num_queries, heads, head_dim).transpose(1, 2)
+    key_value_t = torch.matmul(weight[width:], point_feats_t) + bias[width:].unsqueeze(-1)
+    key_t, value_t = key_value_t.reshape(batch, 2, heads, head_dim, -1).unbind(1)
+    scores = torch.matmul(query, key_t) * head_dim**-0.5
+    attn = F.dropout(torch.softmax(scores, dim=-1), p=mha.dropout, training=block.training)
+    mixed = torch.matmul(attn, value_t.transpose(-1, -2))
+    return mha.out_proj(mixed.transpose(1, 2).reshape(batch, num_queries, width))
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("d_model, dropout", [(64, 0.0), (256, 0.0), (64, 0.3)])
+def test_cross_attend_equals_split_kv_form(dtype, tol, d_model, dropout):
+    """Random in-projection biases (the key bias is left out, the value bias moved after the
+    attention), in eval mode and in training with attention dropout (same RNG state, same mask);
+    float64 also compares the gradients of every parameter and of both inputs. The eval form is also
+    ``nn.MultiheadAttention`` itself."""
+    torch.manual_seed(d_model)
+    block = AttnBlock(d_model=d_model, num_heads=4, ffn_dim=d_model, dropout=dropout).to(dtype)
+    block.train(dropout > 0)
+    with torch.no_grad():
+        block.cross_attn.in_proj_bias.normal_(0.0, 0.5)
+    gen = torch.Generator().manual_seed(d_model)
+    normed = torch.randn(2, 96, d_model, generator=gen, dtype=dtype)
+    point_feats = _realistic_point_feats(2, 1024, d_model, gen).to(dtype)
+    results = []
+    for form in (AttnBlock._cross_attend, _cross_attend_split_kv):
+        torch.manual_seed(99)  # the same dropout mask for both forms
+        q, f = normed.clone().requires_grad_(True), point_feats.clone().requires_grad_(True)
+        block.zero_grad()
+        out = form(block, q, f.transpose(1, 2))
+        (out * torch.linspace(-1, 1, d_model, dtype=dtype)).sum().backward()
+        results.append((out.detach(), q.grad, f.grad, {n: p.grad.clone() for n, p in block.named_parameters()
+                                                       if p.grad is not None}))
+    (out, q_grad, f_grad, grads), (twin_out, twin_q_grad, twin_f_grad, twin_grads) = results
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, twin_out, atol=tol, rtol=0)
+    if not block.training:
+        with torch.no_grad():
+            reference, _ = block.cross_attn(normed, point_feats, point_feats, need_weights=False)
+        torch.testing.assert_close(out, reference, atol=tol, rtol=0)
+    if dtype == torch.float64:
+        torch.testing.assert_close(q_grad, twin_q_grad, atol=1e-10, rtol=1e-10)
+        torch.testing.assert_close(f_grad, twin_f_grad, atol=1e-10, rtol=1e-10)
+        assert set(grads) == set(twin_grads) == {"cross_attn.in_proj_weight", "cross_attn.in_proj_bias",
+                                                 "cross_attn.out_proj.weight", "cross_attn.out_proj.bias"}
+        width = d_model
+        for name in grads:
+            got, expected = grads[name], twin_grads[name]
+            if name == "cross_attn.in_proj_bias":
+                # The key bias has no effect on the output: its gradient is 0 here, rounding noise there.
+                assert float(got[width:2 * width].abs().max()) == 0.0
+                assert float(expected[width:2 * width].abs().max()) < 1e-10
+                got, expected = got[[*range(width), *range(2 * width, 3 * width)]], expected[
+                    [*range(width), *range(2 * width, 3 * width)]]
+            torch.testing.assert_close(got, expected, atol=1e-9, rtol=1e-9, msg=name)

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mempose.model.ops.group import group_points
-from mempose.model.ops.knn import knn, pairwise_sq_dists
+from mempose.model.ops.knn import knn
 
 __all__ = ["ChannelsLastBatchNorm1d", "GAFABlock", "GeometricAwareFeatureAggregation"]
 
@@ -59,19 +59,18 @@ class ChannelsLastBatchNorm1d(nn.BatchNorm1d):
         return super().forward(x.reshape(-1, x.shape[-1])).reshape(x.shape)
 
 
-def _knn_indices(query_xyz: Tensor, points: Tensor, k: int, sq_dists: Tensor | None = None) -> Tensor:
+def _knn_indices(query_xyz: Tensor, points: Tensor, k: int) -> Tensor:
     """Indices of the k nearest points (Euclidean) to each query, nearest first.
 
     Args:
         query_xyz: (B, M, 3).
         points: (B, N, 3).
         k: neighbours per query (static, k <= N).
-        sq_dists: optional (B, M, N) :func:`pairwise_sq_dists` of the same pair, shared by blocks.
 
     Returns:
         (B, M, k) int64 indices into the N axis.
     """
-    return knn(query_xyz, points, k, sq_dists=sq_dists)[1]
+    return knn(query_xyz, points, k)[1]
 
 
 def _gather_rows(values: Tensor, idx: Tensor) -> Tensor:
@@ -101,6 +100,21 @@ def _bias_as_column(layer: nn.Linear) -> Tensor:
     memory (onnxruntime fuses a bias into MatMul only for 2-D inputs).
     """
     return torch.cat([layer.weight, layer.bias.unsqueeze(1)], dim=1)
+
+
+def _rows_linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, addend: Tensor | None = None) -> Tensor:
+    """``x @ weight.T`` plus ``bias`` or plus ``addend`` (any tensor with as many elements as the
+    output) on the 2-D (rows, C_in) view of ``x`` -> (rows, C_out).
+
+    On 2-D rows the export is one ``Gemm`` with the bias or the addend as its C input, and
+    onnxruntime fuses a ReLU that follows it (``FusedGemm``; not across a reshape, so callers apply
+    it to the rows); on GAFA's 4-D (B, M, k, C) tensors a Linear exports as MatMul and Add(s), and
+    its ReLU as a node of its own.
+    """
+    rows = x.reshape(-1, x.shape[-1])
+    if addend is not None:
+        return torch.addmm(addend.reshape(rows.shape[0], -1), rows, weight.t())
+    return F.linear(rows, weight, bias)
 
 
 def _cosine_to_neighbours(query: Tensor, nbr_feats: Tensor) -> Tensor:
@@ -175,7 +189,7 @@ class GAFABlock(nn.Module):
         )
 
     def forward(self, kpt_feats: Tensor, keypoints: Tensor, point_feats: Tensor, points: Tensor,
-                sq_dists: Tensor | None = None) -> Tensor:
+                nearest: Tensor | None = None) -> Tensor:
         """
         Args:
             kpt_feats: (B, M, C) keypoint features.
@@ -183,13 +197,14 @@ class GAFABlock(nn.Module):
                 *detached*; detaching is the caller's job, not done here.
             point_feats: (B, N, C) fused point features (not updated by GAFA).
             points: (B, N, 3) points, same frame as ``keypoints``.
-            sq_dists: optional (B, M, N) keypoint-to-point squared distances (computed when None).
+            nearest: optional (B, M, k') indices of each keypoint's k' >= k nearest points, nearest
+                first, shared by the blocks; the block uses the first k (searched when None).
 
         Returns:
             (B, M, C) refined keypoint features.
         """
         # 1. local kNN aggregation
-        knn_idx = _knn_indices(keypoints, points, self.k, sq_dists)  # (B, M, k)
+        knn_idx = _knn_indices(keypoints, points, self.k) if nearest is None else nearest[..., :self.k]  # (B, M, k)
         nbr_xyz = _gather_rows(points, knn_idx)  # (B, M, k, 3)
 
         query = self.query_mlp(kpt_feats)  # (B, M, C)
@@ -214,10 +229,16 @@ class GAFABlock(nn.Module):
         """``nbr_feat_mlp(cat([gathered point feats, nbr_pos_mlp(offsets)]))``, reassociated.
 
         The first Linear of ``nbr_feat_mlp`` splits as ``W_f f + W_p p + b``. A row-wise linear map
-        commutes with picking rows, so ``W_f`` runs on the N points once instead of on the M*k
-        gathered copies (1.5-3x more rows at k = 16-32). ``p`` is the output of ``nbr_pos_mlp``, which
-        ends in a Linear ``W_3 h + b_3``, so ``W_p p = (W_p W_3) h + W_p b_3``: one (C x C) product
-        of weights instead of a matmul over M*k rows. Same function, same parameters.
+        commutes with picking rows, so ``W_f`` and the bias run on the N points once instead of on the
+        M*k gathered copies (1.5-3x more rows at k = 16-32). ``p`` is the output of ``nbr_pos_mlp``,
+        which ends in a Linear ``W_3 h + b_3``, so ``W_p p = (W_p W_3) h + W_p b_3``: one (C x C)
+        product of weights instead of a matmul over M*k rows. Same function, same parameters.
+
+        The layers over the M*k rows run on their (B*M*k, C) view (:func:`_rows_linear`): each exports
+        as one ``Gemm`` that carries its bias, or the gathered per-point part as its C input, with the
+        ReLU after it fused in, instead of MatMul, Add and Relu nodes over (B, M, k, C) tensors: fewer
+        passes over the block's largest tensors (docs/performance.md, GAFA and keypoint detector
+        pairwise tensors).
 
         Shapes: point_feats (B, N, C), knn_idx (B, M, k), nbr_offsets (B, M, k, 3) keypoint - neighbour.
         """
@@ -225,12 +246,12 @@ class GAFABlock(nn.Module):
         width = point_feats.shape[-1]
         feat_weight, pos_weight = first.weight[:, :width], first.weight[:, width:]
         pos_first, pos_relu1, pos_second, pos_relu2, pos_last = self.nbr_pos_mlp
-        # nbr_pos_mlp before its last Linear, the second Linear's bias carried by a constant channel
-        hidden1 = pos_relu1(_with_unit_channel(pos_first(nbr_offsets), 1.0))  # (B, M, k, hidden + 1)
-        pos_hidden = pos_relu2(torch.matmul(hidden1, _bias_as_column(pos_second).t()))  # (B, M, k, C)
-        pos_part = F.linear(pos_hidden, pos_weight @ pos_last.weight, pos_weight @ pos_last.bias + first.bias)
-        feat_part = _gather_rows(F.linear(point_feats, feat_weight), knn_idx)
-        return last(relu(feat_part + pos_part))
+        point_part = F.linear(point_feats, feat_weight, pos_weight @ pos_last.bias + first.bias)  # (B, N, C)
+        gathered = _gather_rows(point_part, knn_idx)  # (B, M, k, C)
+        hidden = pos_relu1(_rows_linear(nbr_offsets, pos_first.weight, pos_first.bias))  # (B*M*k, hidden)
+        hidden = pos_relu2(_rows_linear(hidden, pos_second.weight, pos_second.bias))  # (B*M*k, C)
+        hidden = relu(_rows_linear(hidden, pos_weight @ pos_last.weight, addend=gathered))  # (B*M*k, C)
+        return _rows_linear(hidden, last.weight, last.bias).reshape(gathered.shape)
 
     def _mean_pair_encoding(self, keypoints: Tensor) -> Tensor:
         """``kpt_rel_pos_mlp(K_i - K_j)`` averaged over j, computed without the (M*M, C) last layer.
@@ -285,8 +306,10 @@ class GeometricAwareFeatureAggregation(nn.Module):
         Returns:
             (B, M, C) aggregated keypoint features.
         """
-        # Every block searches the same keypoints among the same points: one distance matrix.
-        sq_dists = pairwise_sq_dists(keypoints.detach(), points.detach())  # (B, M, N)
+        # Every block searches the same keypoints among the same points: one search for the largest
+        # k; the k nearest of a smaller block are the first k of those (nearest first; among exactly
+        # equal distances ONNX TopK keeps the lower index first either way).
+        nearest = _knn_indices(keypoints, points, max(block.k for block in self.blocks))  # (B, M, max k)
         for block in self.blocks:
-            kpt_feats = block(kpt_feats, keypoints, point_feats, points, sq_dists)
+            kpt_feats = block(kpt_feats, keypoints, point_feats, points, nearest)
         return kpt_feats

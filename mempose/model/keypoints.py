@@ -51,8 +51,11 @@ def cosine_heatmap(
     query_norm = torch.linalg.vector_norm(queries, dim=-1, keepdim=True)  # (B, M, 1)
     point_norm = torch.linalg.vector_norm(point_feats, dim=-1, keepdim=True)  # (B, N, 1)
     dots = torch.matmul(queries, point_feats.transpose(1, 2))  # (B, M, N)
-    cosine = dots / (torch.matmul(query_norm, point_norm.transpose(1, 2)) + eps)
-    return torch.softmax(cosine / temperature, dim=-1)
+    # (|q| |f| + eps) * temperature as one K = 2 product, [t |q|, t eps] . [|f|, 1]: the eps Add and
+    # the temperature Div on the (B, M, N) logits become part of the MatMul.
+    query_side = torch.cat([query_norm, torch.full_like(query_norm, eps)], dim=-1) * temperature  # (B, M, 2)
+    point_side = torch.cat([point_norm, torch.ones_like(point_norm)], dim=-1)  # (B, N, 2)
+    return torch.softmax(dots / torch.matmul(query_side, point_side.transpose(1, 2)), dim=-1)
 
 
 class AttnBlock(nn.Module):
@@ -120,8 +123,13 @@ class AttnBlock(nn.Module):
 
         With keys and values projected as ``W (B, C, N)``, the head split is a free reshape of the
         channel axis: no per-block transposes of the (B, N, C) keys and values, which is what
-        ``nn.MultiheadAttention`` exports (seq-first layout, in-projection and head split). Same
-        parameters (``in_proj_weight``, ``in_proj_bias``, ``out_proj``) and same function.
+        ``nn.MultiheadAttention`` exports (seq-first layout, in-projection and head split). Keys and
+        values are two products (no Split copy of a (B, 2C, N) one), and no (B, h, M, N) or (B, C, N)
+        tensor gets an elementwise pass: the ``1 / sqrt(d)`` score scale is folded into the query
+        projection; the key bias adds ``q . b_k`` to a whole row of scores, which the softmax cancels,
+        so it is left out; the value bias is added to the (B, h, M, d) output, since the attention
+        rows sum to 1 (times their sums when dropout rescales them). Same parameters
+        (``in_proj_weight``, ``in_proj_bias``, ``out_proj``) and same function.
 
         normed (B, M, C), point_feats_t (B, C, N) -> (B, M, C).
         """
@@ -130,13 +138,16 @@ class AttnBlock(nn.Module):
         heads = mha.num_heads
         head_dim = width // heads
         weight, bias = mha.in_proj_weight, mha.in_proj_bias
-        query = F.linear(normed, weight[:width], bias[:width])
+        scale = head_dim**-0.5
+        query = F.linear(normed, weight[:width] * scale, bias[:width] * scale)
         query = query.reshape(batch, num_queries, heads, head_dim).transpose(1, 2)  # (B, h, M, d)
-        key_value_t = torch.matmul(weight[width:], point_feats_t) + bias[width:].unsqueeze(-1)  # (B, 2C, N)
-        key_t, value_t = key_value_t.reshape(batch, 2, heads, head_dim, -1).unbind(1)  # each (B, h, d, N)
-        scores = torch.matmul(query, key_t) * head_dim**-0.5  # (B, h, M, N)
-        attn = F.dropout(torch.softmax(scores, dim=-1), p=mha.dropout, training=self.training)
-        mixed = torch.matmul(attn, value_t.transpose(-1, -2))  # (B, h, M, d)
+        key_t = torch.matmul(weight[width:2 * width], point_feats_t).reshape(batch, heads, head_dim, -1)  # (B, h, d, N)
+        value_t = torch.matmul(weight[2 * width:], point_feats_t).reshape(batch, heads, head_dim, -1)
+        attn = F.dropout(torch.softmax(torch.matmul(query, key_t), dim=-1), p=mha.dropout, training=self.training)
+        value_bias = bias[2 * width:].reshape(heads, 1, head_dim)
+        if self.training and mha.dropout > 0:
+            value_bias = value_bias * attn.sum(dim=-1, keepdim=True)
+        mixed = torch.matmul(attn, value_t.transpose(-1, -2)) + value_bias  # (B, h, M, d)
         return mha.out_proj(mixed.transpose(1, 2).reshape(batch, num_queries, width))
 
 
