@@ -139,7 +139,9 @@ def gemm_ceilings(threads: int, size: int = 2048, repeats: int = 5) -> dict[str,
 
 
 def branch_of(node_name: str) -> str:
-    """Encoder branch of an exported node name: its first scope ``/point_branch/...``, else other."""
+    """Encoder branch of an exported node name: its first scope ``/point_branch/...``, else other.
+    onnxruntime names a node it fused from exported ones ``fused /aggregation/...``: its scope counts."""
+    node_name = node_name.removeprefix("fused ")
     scope = node_name.split("/")[1] if node_name.startswith("/") else ""
     return ENCODER_BRANCHES.get(scope, OTHER_BRANCH)
 

@@ -93,3 +93,13 @@ def test_targets_refuses_what_is_not_an_fps_result(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "targets.py"), str(bad),
                            str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not an fps.py JSON result" in done.stderr
+
+
+def test_encoder_branch_of_a_node_fused_by_onnxruntime_is_its_scope(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import fps
+
+    assert fps.branch_of("/aggregation/blocks.0/Gemm") == "aggregation"
+    assert fps.branch_of("fused /aggregation/blocks.0/Gemm") == "aggregation"  # Gemm + Relu fused at load
+    assert fps.branch_of("fused /point_branch/sa_layers.0/MatMul") == "point"
+    assert fps.branch_of("ReorderOutput") == fps.OTHER_BRANCH
