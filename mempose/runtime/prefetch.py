@@ -4,6 +4,8 @@ While the consumer works on item ``i`` (a frame posed by the graphs), one daemon
 ``i + 1`` (the frame's files read and their PNGs decoded). onnxruntime and ``cv2.imdecode`` release the
 GIL, so the two overlap. At most one item is read ahead: the thread starts ``i + 1`` only once the
 consumer has taken ``i``, so at most two items live at once (the one in use and the next).
+It helps when a core has idle moments and costs when none has (docs/performance.md, "Reading the
+next frame ahead"), hence ``mempose-run --no-prefetch``.
 """
 from __future__ import annotations
 
