@@ -62,13 +62,17 @@ def test_a_config_without_a_set_is_nocs_and_only_nocs_may_omit_it():
         MemPoseConfig.from_dict(broken)
 
 
-def test_models_tiny_pt_loads_as_the_nocs_set_unchanged():
+def test_models_tiny_pt_and_its_copy_from_before_category_sets_load_as_the_nocs_set(tmp_path):
     payload = read_checkpoint("models/tiny.pt")
-    assert "category_set" not in payload["config"]  # written before category sets
-    model = MemPose.from_checkpoint("models/tiny.pt")
-    assert model.config.category_set == NOCS and model.memory.bank.shape[0] == 6
-    preset = get_preset("tiny").replace(memory_length=model.config.memory_length)
-    assert MemPoseConfig.from_dict(payload["config"]).to_dict() == preset.to_dict()
+    # the shipped model is a nocs model, written with the set or (the first one) before sets existed
+    assert payload["config"].get("category_set", NOCS.to_dict()) == NOCS.to_dict()
+    legacy_file = tmp_path / "legacy.pt"  # the same checkpoint as written before category sets
+    torch.save({**payload, "config": legacy(payload["config"])}, legacy_file)
+    for path in ("models/tiny.pt", legacy_file):
+        model = MemPose.from_checkpoint(path)
+        assert model.config.category_set == NOCS and model.memory.bank.shape[0] == 6
+        preset = get_preset("tiny").replace(memory_length=model.config.memory_length)
+        assert MemPoseConfig.from_dict(read_checkpoint(path)["config"]).to_dict() == preset.to_dict()
 
 
 # ------------------------------------------------------------------------------------------- training
