@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""The memory ablation as a markdown table: ``mempose-eval --json`` files grouped by row label.
+
+    .venv/bin/python scripts/ablation_table.py "none=out/a/nomem_s0.json,out/a/nomem_s1.json" \\
+        "frozen=out/a/frozen_s0.json,out/a/frozen_s1.json" "updating=out/a/update_s0.json"
+
+Each argument is ``LABEL=FILE[,FILE...]``, one file per seed. A row gives the mean over its seeds of
+every NOCS metric (AP in %) and, with two or more seeds, the seeds' min-max under it; the last column
+is the lowest class's 10deg5cm (the issue's "every class at least 25"). Only JSON is read, capped in
+size; a file that is not a mempose-eval result is a one-line error, exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
+MAX_METRICS_BYTES = 1 << 20  # a mempose-eval --json file is a few KB
+
+
+class TableUsageError(ValueError):
+    pass
+
+
+def read_metrics(path: Path) -> dict:
+    try:
+        if path.stat().st_size > MAX_METRICS_BYTES:
+            raise TableUsageError(f"{path}: larger than {MAX_METRICS_BYTES} bytes, not a mempose-eval result")
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise TableUsageError(f"{path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise TableUsageError(f"{path}: not JSON ({exc})") from None
+    if not (isinstance(data, dict) and isinstance(data.get("mean"), dict) and isinstance(data.get("per_class"), dict)
+            and all(isinstance(data["mean"].get(m), (int, float)) for m in METRICS)):
+        raise TableUsageError(f"{path}: not a mempose-eval --json result (no mean {', '.join(METRICS)})")
+    values = [data["mean"][m] for m in METRICS] + [c.get("10deg5cm") for c in data["per_class"].values()]
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+        raise TableUsageError(f"{path}: a metric is missing or not finite")
+    return data
+
+
+def parse_row(text: str) -> tuple[str, list[Path]]:
+    label, sep, files = text.partition("=")
+    if not sep or not label.strip() or not files.strip():
+        raise TableUsageError(f"{text!r}: expected LABEL=FILE[,FILE...]")
+    return label.strip(), [Path(f) for f in files.split(",") if f]
+
+
+def table(rows: list[tuple[str, list[dict]]]) -> list[str]:
+    lines = ["| memory | seeds | " + " | ".join(METRICS) + " | lowest class 10deg5cm |",
+             "|---|---:|" + "---:|" * (len(METRICS) + 1)]
+    for label, results in rows:
+        columns = [[r["mean"][m] for r in results] for m in METRICS]
+        worst = [min(r["per_class"].values(), key=lambda c: c["10deg5cm"]) for r in results]
+        worst_names = [min(r["per_class"], key=lambda n: r["per_class"][n]["10deg5cm"]) for r in results]
+        columns.append([w["10deg5cm"] for w in worst])
+        cells = []
+        for values in columns:
+            mean = sum(values) / len(values)
+            cells.append(f"{mean:.1f}" + (f" ({min(values):.1f}-{max(values):.1f})" if len(values) > 1 else ""))
+        cells[-1] += " " + "/".join(sorted(set(worst_names)))
+        lines.append(f"| {label} | {len(results)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("rows", nargs="+", help="LABEL=FILE[,FILE...] (one mempose-eval --json file per seed)")
+    args = parser.parse_args(argv)
+    try:
+        rows = [(label, [read_metrics(p) for p in paths]) for label, paths in map(parse_row, args.rows)]
+    except TableUsageError as exc:
+        print(f"ablation_table.py: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(table(rows)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
