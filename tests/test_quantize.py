@@ -1,4 +1,9 @@
-"""mempose-export --int8: signed per-channel int8 encoder, hashed in the manifest, checked against fp32."""
+"""mempose-export --int8: signed per-channel int8 encoder, hashed in the manifest, checked against fp32.
+
+The model is the tiny preset with the DINOv2 ViT-S/14 image branch at 112 px (random weights, a full
+random bank): int8 applies to DINOv2's MatMuls. The shipped tiny model's image branch is a CNN, so
+its int8 graph changes only the memory-entry MLP, which frozen-memory poses do not use.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -10,28 +15,42 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+import torch
 from test_run import read_jsonl
 
 from mempose.data.synth import main as synth_main
 from mempose.eval.parity import rendered_test_batches, rotation_angle_deg_chord
 from mempose.export.cli import main as export_main
-from mempose.export.quantize import FP32_SCOPE_LADDER, quantize_model_dir
+from mempose.export.quantize import quantize_model_dir
+from mempose.model.config import get_preset
+from mempose.model.network import MemPose
 from mempose.runtime.cli import main as run_main
 from mempose.runtime.manifest import MANIFEST_NAME, ManifestError, load_manifest, sha256_of, write_manifest
 from mempose.runtime.session import PoseSession
 
-SHIPPED_TINY = Path(__file__).resolve().parents[1] / "models" / "tiny.pt"
 CHECK_OBJECTS = 10
 
 
 @pytest.fixture(scope="module")
-def int8_dir(tmp_path_factory) -> tuple[Path, str]:
-    """The shipped trained tiny model exported (verified, so that mempose-run takes it) with --int8
-    through the CLI, and its log."""
+def vit_checkpoint(tmp_path_factory) -> Path:
+    """tiny with DINOv2 ViT-S/14 at 112 px, random weights and a full random memory bank."""
+    torch.manual_seed(0)
+    model = MemPose(get_preset("tiny").replace(image_backbone="dinov2_vits14", image_size=112))
+    with torch.no_grad():
+        model.memory.bank.normal_()
+        model.memory.fill.fill_(model.memory.length)
+    path = tmp_path_factory.mktemp("vit") / "vit_tiny.pt"
+    model.save_checkpoint(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def int8_dir(tmp_path_factory, vit_checkpoint) -> tuple[Path, str]:
+    """That model exported (verified, so that mempose-run takes it) with --int8 through the CLI, and its log."""
     out = tmp_path_factory.mktemp("int8") / "tiny"
     log = io.StringIO()
     with contextlib.redirect_stdout(log):
-        code = export_main([str(SHIPPED_TINY), "-o", str(out), "--int8", "--int8-objects", str(CHECK_OBJECTS)])
+        code = export_main([str(vit_checkpoint), "-o", str(out), "--int8", "--int8-objects", str(CHECK_OBJECTS)])
     assert code == 0, log.getvalue()
     return out, log.getvalue()
 
@@ -95,6 +114,7 @@ def test_int8_encoder_has_integer_matmuls_with_signed_weights(int8_dir):
     int8 = onnx.load(str(out / "encoder.int8.onnx"))
     ops = [n.op_type for n in int8.graph.node]
     assert ops.count("MatMulInteger") > 10 and ops.count("DynamicQuantizeLinear") > 0
+    assert [n for n in int8.graph.node if n.op_type == "MatMulInteger" and n.name.startswith("/image_branch/")]
     weights = {t.name: t for t in int8.graph.initializer}
     for node in int8.graph.node:
         if node.op_type in ("MatMulInteger", "ConvInteger"):
@@ -103,11 +123,17 @@ def test_int8_encoder_has_integer_matmuls_with_signed_weights(int8_dir):
     assert not [t.name for t in int8.graph.initializer if t.data_type == onnx.TensorProto.UINT8]
     assert [i.name for i in int8.graph.input] == [i.name for i in fp32.graph.input]
     assert [o.name for o in int8.graph.output] == [o.name for o in fp32.graph.output]
-    # The point branch's MatMuls stay fp32 (FP32_SCOPES): every one of them is still a plain MatMul.
-    point_fp32 = {n.name for n in fp32.graph.node if n.op_type == "MatMul" and n.name.startswith("/point_branch/")}
-    point_int8 = {n.name for n in int8.graph.node if n.op_type == "MatMul" and n.name.startswith("/point_branch/")}
-    assert point_fp32 and point_int8 == point_fp32
-    assert not [n.name for n in int8.graph.node if n.op_type == "MatMulInteger" and "/point_branch/" in n.name]
+    # The MatMuls and Gemms of the point branch, keypoint detector and aggregation stay fp32 (FP32_SCOPES):
+    # no integer op in those scopes, and every fp32 product is still there (a Gemm may have become a
+    # MatMul named after it plus an Add: the quantizer rewrites Gemms so), and the manifest names them.
+    for scope in ("/point_branch/", "/keypoint_detector/", "/aggregation/"):
+        before = {n.name for n in fp32.graph.node if n.op_type in ("MatMul", "Gemm") and n.name.startswith(scope)}
+        after = {n.name.removesuffix("_MatMul") for n in int8.graph.node
+                 if n.op_type in ("MatMul", "Gemm") and n.name.startswith(scope)}
+        assert before and after == before, scope
+        assert not [n.name for n in int8.graph.node if n.op_type == "MatMulInteger" and scope in n.name], scope
+    assert load_manifest(out).int8["options"]["fp32_scopes"] == ["/point_branch/", "/keypoint_detector/",
+                                                                 "/aggregation/"]
 
 
 def test_int8_session_is_close_to_fp32_and_the_manifest_numbers_are_real(int8_dir):
@@ -158,44 +184,13 @@ def test_failed_check_removes_the_int8_graphs_unless_forced(int8_dir, tmp_path):
     assert (plain / MANIFEST_NAME).read_text() == before
     PoseSession(plain)
 
-    # every rung of the ladder was tried, each with more of the encoder in fp32
-    assert [a["fp32_scopes"] for a in report.attempts] == [list(rung) for rung in FP32_SCOPE_LADDER]
-    assert not any(a["passed"] for a in report.attempts)
-
     forced = quantize_model_dir(plain, objects=4, rotation_tol_deg=0.0, translation_tol_cm=0.0, force=True,
                                 log=lambda _: None)
     assert not forced.passed and forced.kept and forced.files == ["encoder.int8.onnx"]
     int8 = load_manifest(plain).int8
     assert int8["passed"] is False and int8["accuracy"]["criterion"]["rotation_deg"] == 0.0
-    assert int8["options"]["fp32_scopes"] == list(FP32_SCOPE_LADDER[-1])  # forced: the last rung is kept
-    assert len(int8["attempts"]) == len(FP32_SCOPE_LADDER)
     with pytest.warns(UserWarning, match="failed the export's accuracy check"):
         PoseSession(plain, precision="int8")
-
-
-def test_a_failing_rung_is_quantized_again_with_more_of_the_encoder_in_fp32(int8_dir, tmp_path):
-    """The ladder on the shipped model: everything quantized, then the last rung. A rotation tolerance
-    between the two rungs' largest errors (measured first) fails the first and passes the second."""
-    plain = fp32_only_copy(int8_dir[0], tmp_path / "plain")
-    encoder = onnx.load(str(plain / "encoder.onnx"))
-    ladder = ((), FP32_SCOPE_LADDER[-1])
-    probe = quantize_model_dir(plain, objects=6, rotation_tol_deg=0.0, translation_tol_cm=0.0,
-                               log=lambda _: None, ladder=ladder)
-    everything, most_fp32 = (a["rotation_deg_max"] for a in probe.attempts)
-    assert most_fp32 < everything  # quantizing less of the encoder stays closer to fp32
-    lines: list[str] = []
-    report = quantize_model_dir(plain, objects=6, rotation_tol_deg=(everything + most_fp32) / 2,
-                                translation_tol_cm=100.0, min_fraction=1.0, log=lines.append, ladder=ladder)
-    assert report.passed and report.kept
-    assert [a["passed"] for a in report.attempts] == [False, True]
-    assert "trying again with /point_branch/ /aggregation/ /keypoint_detector/ also in fp32" in "\n".join(lines)
-    int8 = load_manifest(plain).int8
-    assert int8["options"]["fp32_scopes"] == list(FP32_SCOPE_LADDER[-1]) and int8["attempts"] == report.attempts
-    # the kept graph has every MatMul of those scopes in fp32, and still quantizes the image branch
-    kept = onnx.load(str(plain / "encoder.int8.onnx"))
-    scoped = {n.name for n in encoder.graph.node if n.op_type == "MatMul" and n.name.startswith(FP32_SCOPE_LADDER[-1])}
-    assert scoped and scoped <= {n.name for n in kept.graph.node if n.op_type == "MatMul"}
-    assert any(n.op_type == "MatMulInteger" for n in kept.graph.node)
 
 
 def test_mempose_run_with_int8_graphs(int8_dir, tmp_path):

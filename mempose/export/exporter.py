@@ -252,7 +252,7 @@ def export_model(
                           f"(the model directory {target} was written; its manifest records the failure)")
     if int8_report is not None and not int8_report.passed:
         if not int8_report.kept:
-            raise ExportError(refusal_message(target, int8_report.accuracy, int8_report.attempts))
+            raise ExportError(refusal_message(target, int8_report.accuracy))
         log(f"WARNING: the int8 graphs failed the accuracy check and were kept (--int8-force); {target}'s "
             f"manifest records int8 passed: false")
     return report

@@ -19,19 +19,18 @@ Decisions (their measurements: docs/performance.md, "Measurements behind the def
 
 * Only the encoder is quantized (``QUANTIZED_GRAPHS``): it holds most of the weights; memory_read and
   pose_head are a small share of the frame and int8 makes them no faster.
-* In the encoder only MatMuls (DINOv2 blocks, keypoint detector, GAFA MLPs) are quantized
-  (``ENCODER_OP_TYPES``): ``ConvInteger`` has no packed kernel (im2col + integer GEMM), so int8
-  Convs are slower than onnxruntime's NCHWc fp32 ``Conv`` and less accurate.
-* The point branch's MatMuls (its shared MLPs on channel-last tensors) stay fp32 (``FP32_SCOPES``):
-  they carry point coordinates and local geometry, and quantized they moved the trained model's
-  poses about five times farther from fp32 than the rest of the encoder does.
-* Which other parts stay fp32 is decided per model, by the check itself (``FP32_SCOPE_LADDER``): when
-  the int8 graph fails it, the encoder is quantized again with the next rung's scopes also in fp32
-  (the aggregation, then the keypoint detector), and the first rung that passes is kept. A better
-  trained model can be more sensitive: tiny_next at iteration 2000 passed only at the third rung
-  (docs/shipped_model.md), the shipped tiny and a random vits14 pass at the first. The manifest
-  records the kept rung (``options["fp32_scopes"]``) and every attempt's accuracy. Each rung leaves
-  more MatMuls in fp32, so it is slower on VNNI/AMX CPUs, which is why the ladder starts small.
+* In the encoder only MatMuls are quantized (``ENCODER_OP_TYPES``): ``ConvInteger`` has no packed
+  kernel (im2col + integer GEMM), so int8 Convs are slower than onnxruntime's NCHWc fp32 ``Conv`` and
+  less accurate (a ``Gemm``, such as GAFA's neighbour layers, is quantized as a MatMul).
+* The MatMuls of the point branch, the keypoint detector and the aggregation (GAFA) stay fp32
+  (``FP32_SCOPES``), so int8 covers the image branch's (DINOv2's) and the few outside the branches. The point branch carries coordinates and
+  local geometry, and quantized it moved the shipped model's poses about five times farther from fp32
+  than the rest of the encoder did. A better trained model was more sensitive: tiny_next at iteration
+  2000 passed the check only with the keypoint detector and the aggregation in fp32 too
+  (docs/shipped_model.md). Keeping those two fp32 costs almost no speed: on the AMX Xeon their
+  branches ran 46.7 / 68.3 ms per 4-object vits14 batch in fp32 and 46.4 / 66.0 ms in int8
+  (their time is attention products and memory-bound work, which int8 does not touch), against
+  210 / 92 ms for the DINOv2 blocks.
 * int8 is faster only on CPUs with VNNI (``vpdpbusd``) or AMX; without them MLAS's u8s8 GEMM is no
   faster than its fp32 GEMM and dynamic quantization adds passes over every activation, so int8
   then buys smaller weight files only.
@@ -47,7 +46,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -86,7 +85,6 @@ class Int8Report:
     files: list[str]
     accuracy: dict[str, Any]
     options: dict[str, Any] = field(default_factory=dict)
-    attempts: list[dict[str, Any]] = field(default_factory=list)  # one per rung tried (attempt_record)
 
 
 def int8_file_name(fp32_file: str) -> str:
@@ -107,6 +105,7 @@ def quantization_options(reduce_range: bool = REDUCE_RANGE) -> dict[str, Any]:
         "reduce_range": bool(reduce_range),
         "op_types": {name: list(ENCODER_OP_TYPES) for name in QUANTIZED_GRAPHS},
         "extra_options": {"MatMulConstBOnly": True},
+        "fp32_scopes": list(FP32_SCOPES),
         "onnxruntime": onnxruntime.__version__,
     }
 
@@ -127,34 +126,37 @@ def vector_weight_matmuls(path: Path) -> list[str]:
             if node.op_type == "MatMul" and node.input[1] in ranks and ranks[node.input[1]] != 2]
 
 
-# Name scopes (exported node-name prefixes) whose MatMuls stay fp32, tried in this order until the
-# int8 check passes; the first rung is always fp32 (see the module docstring).
-FP32_SCOPE_LADDER: tuple[tuple[str, ...], ...] = (
-    ("/point_branch/",),
-    ("/point_branch/", "/aggregation/"),
-    ("/point_branch/", "/aggregation/", "/keypoint_detector/"),
-)
-FP32_SCOPES: tuple[str, ...] = FP32_SCOPE_LADDER[0]
+# Name scopes (exported node-name prefixes) whose MatMuls stay fp32; see the module docstring.
+FP32_SCOPES: tuple[str, ...] = ("/point_branch/", "/keypoint_detector/", "/aggregation/")
 
 
 def scoped_matmuls(path: Path, scopes: tuple[str, ...] = FP32_SCOPES) -> list[str]:
-    """MatMul nodes of the graph whose names start with one of ``scopes``."""
+    """The names to exclude for the MatMul and Gemm nodes whose names start with one of ``scopes``.
+
+    The dynamic quantizer first replaces every Gemm ``G`` by a MatMul named ``G_MatMul`` (and an Add),
+    then quantizes by those names, so a Gemm is excluded by both names.
+    """
     import onnx
 
     graph = onnx.load(str(path), load_external_data=False).graph
-    return [node.name for node in graph.node if node.op_type == "MatMul" and node.name.startswith(scopes)]
+    names = []
+    for node in graph.node:
+        if node.name.startswith(scopes) and node.op_type in ("MatMul", "Gemm"):
+            names.append(node.name)
+            if node.op_type == "Gemm":
+                names.append(node.name + "_MatMul")
+    return names
 
 
-def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool,
-                   fp32_scopes: tuple[str, ...] = FP32_SCOPES) -> list[str]:
+def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool) -> list[str]:
     """Write the dynamic int8 version of the fp32 graph ``source`` to ``target`` and check it.
 
     Returns the names of the nodes of ``op_types`` left in fp32 (:func:`vector_weight_matmuls`,
-    :func:`scoped_matmuls` of ``fp32_scopes``).
+    :func:`scoped_matmuls`).
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    excluded = sorted(set(vector_weight_matmuls(source)) | set(scoped_matmuls(source, fp32_scopes)))
+    excluded = sorted(set(vector_weight_matmuls(source)) | set(scoped_matmuls(source)))
     quant_logger = logging.getLogger()  # the quantizer warns about pre-processing through the root logger
     level = quant_logger.level
     quant_logger.setLevel(logging.ERROR)
@@ -216,67 +218,46 @@ def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
                        reduce_range: bool = REDUCE_RANGE, rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
                        translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
                        min_fraction: float = MIN_PASS_FRACTION, threads: int | None = None,
-                       log: Callable[[str], None] = print,
-                       ladder: tuple[tuple[str, ...], ...] = FP32_SCOPE_LADDER) -> Int8Report:
+                       log: Callable[[str], None] = print) -> Int8Report:
     """Add int8 graphs to the fp32 model directory ``model_dir`` and check them (see module doc).
 
-    The rungs of ``ladder`` are tried in order until one passes the check. The manifest gains
-    ``"int8": {"graphs", "options", "accuracy", "passed", "attempts"}`` and the int8 files in
-    ``"files"``. When no rung passes and not ``force``, the int8 files are deleted and the manifest is
-    restored (the report says ``kept=False``); with ``force`` the last rung's graphs are kept. Nothing
-    is raised for a failed check, the caller decides.
+    The manifest gains ``"int8": {"graphs", "options", "accuracy", "passed"}`` and the int8 files
+    in ``"files"``. When the check fails and not ``force``, the int8 files are deleted and the
+    manifest is restored (the report says ``kept=False``); nothing is raised, the caller decides.
     """
-    if not ladder:
-        raise ValueError("quantize_model_dir: the fp32 scope ladder is empty")
     model_dir = Path(model_dir)
     manifest = load_manifest(model_dir, **EXPORT_CHECK)
     earlier = set((manifest.int8 or {}).get("graphs", {}).values())  # re-quantizing replaces them
     original = {key: value for key, value in manifest.data.items() if key != "int8"}
     original["files"] = [name for name in manifest.data["files"] if name not in earlier]
-    graphs = {name: int8_file_name(manifest.graph(name).file) for name in QUANTIZED_GRAPHS}
-    attempts: list[dict[str, Any]] = []
+    graphs: dict[str, str] = {}
+    kept_fp32: dict[str, list[str]] = {}
     try:
-        for rung, scopes in enumerate(ladder):
-            kept_fp32 = {name: quantize_graph(model_dir / manifest.graph(name).file, model_dir / graphs[name],
-                                              ENCODER_OP_TYPES, reduce_range, scopes)
-                         for name in QUANTIZED_GRAPHS}
-            options = {**quantization_options(reduce_range), "fp32_scopes": list(scopes),
-                       "excluded_nodes": kept_fp32}
-            data = {**original, "files": [*original["files"], *graphs.values()],
-                    "int8": {"graphs": graphs, "options": options, "accuracy": None, "passed": None,
-                             "attempts": attempts}}
-            write_manifest(model_dir, data)
-            accuracy = compare_precisions(model_dir, objects, rotation_tol_deg, translation_tol_cm, min_fraction,
-                                          threads=threads)
-            attempts.append(attempt_record(scopes, accuracy))
-            if accuracy["passed"] or rung == len(ladder) - 1:
-                break
-            log(f"  int8 with fp32 scopes {' '.join(scopes)}: {accuracy['fraction_within']:.1%} of "
-                f"{accuracy['objects']} objects within tolerance, below {min_fraction:.0%}; trying again with "
-                f"{' '.join(ladder[rung + 1][len(scopes):]) or 'other scopes'} also in fp32")
+        for name in QUANTIZED_GRAPHS:
+            fp32_file = manifest.graph(name).file
+            graphs[name] = int8_file_name(fp32_file)
+            kept_fp32[name] = quantize_graph(model_dir / fp32_file, model_dir / graphs[name], ENCODER_OP_TYPES,
+                                             reduce_range)
+        options = {**quantization_options(reduce_range), "excluded_nodes": kept_fp32}
+        data = {**original, "files": [*original["files"], *graphs.values()],
+                "int8": {"graphs": graphs, "options": options, "accuracy": None, "passed": None}}
+        write_manifest(model_dir, data)
+        accuracy = compare_precisions(model_dir, objects, rotation_tol_deg, translation_tol_cm, min_fraction,
+                                      threads=threads)
     except BaseException:
         _remove_int8(model_dir, graphs.values(), original)
         raise
-    log(f"  fp32 scopes: {' '.join(scopes)}")
     for line in accuracy_table(accuracy):
         log(line)
     passed = accuracy["passed"]
     if not passed and not force:
         _remove_int8(model_dir, graphs.values(), original)
-        return Int8Report(False, False, [], accuracy, options, attempts)
+        return Int8Report(False, False, [], accuracy, options)
     data["int8"].update(accuracy=accuracy, passed=passed)
     write_manifest(model_dir, data)
     for stale in earlier - set(graphs.values()):  # int8 files of an earlier run no longer listed
         (model_dir / stale).unlink(missing_ok=True)
-    return Int8Report(passed, True, list(graphs.values()), accuracy, options, attempts)
-
-
-def attempt_record(scopes: tuple[str, ...], accuracy: dict[str, Any]) -> dict[str, Any]:
-    """One rung's result as the manifest keeps it (``int8["attempts"]``)."""
-    return {"fp32_scopes": list(scopes), "passed": bool(accuracy["passed"]),
-            "fraction_within": accuracy["fraction_within"], "objects": accuracy["objects"],
-            "rotation_deg_max": accuracy["rotation_deg"]["max"],
-            "translation_cm_max": accuracy["translation_cm"]["max"]}
+    return Int8Report(passed, True, list(graphs.values()), accuracy, options)
 
 
 def _remove_int8(model_dir: Path, files, original: dict[str, Any]) -> None:
@@ -286,11 +267,10 @@ def _remove_int8(model_dir: Path, files, original: dict[str, Any]) -> None:
         write_manifest(model_dir, original)
 
 
-def refusal_message(model_dir: Path, accuracy: dict[str, Any], attempts: Sequence[dict[str, Any]] = ()) -> str:
+def refusal_message(model_dir: Path, accuracy: dict[str, Any]) -> str:
     crit = accuracy["criterion"]
-    scopes = f" with {' '.join(attempts[-1]['fp32_scopes'])} in fp32" if attempts else ""
-    return (f"int8 accuracy check failed{scopes}: only {accuracy['fraction_within']:.1%} of {accuracy['objects']} "
-            f"objects within {crit['rotation_deg']:g} deg and {crit['translation_cm']:g} cm of fp32 (need "
+    return (f"int8 accuracy check failed: only {accuracy['fraction_within']:.1%} of {accuracy['objects']} objects "
+            f"within {crit['rotation_deg']:g} deg and {crit['translation_cm']:g} cm of fp32 (need "
             f"{crit['min_fraction']:.0%}); the int8 graphs were not kept, the fp32 model directory {model_dir} is "
             f"valid (pass --int8-force to keep them anyway)")
 

@@ -335,10 +335,7 @@ MANIFEST_SCHEMA: Check = record(
     },
     optional={"int8": record({"graphs": mapping(file_name(), keys=text(GRAPH_NAMES), nonempty=True),
                               "options": mapping(anything()), "accuracy": nullable(mapping(anything())),
-                              "passed": nullable(boolean())},
-                             # one record per fp32-scope rung the export tried (mempose.export.quantize)
-                             optional={"attempts": list_of(record({"fp32_scopes": list_of(text()),
-                                                                   "passed": boolean()}, extra=True))})},
+                              "passed": nullable(boolean())})},
     extra=True,
 )
 
