@@ -2,7 +2,7 @@
 # The run meant to replace models/tiny.pt (issue 14: leave the mean-yaw plateau) and its memory
 # ablation, all from one recipe: the tiny preset on the same 1200 synthetic frames as the shipped
 # model, laid over 4000 iterations with two triangular2 learning-rate cycles (peaks at 1000 and
-# 3000), batch 12, one CPU thread, held-out metrics every 200 iterations.
+# 3000), batch 12, one CPU thread (THREADS=2 when nothing else runs), held-out metrics every 200 iterations.
 #
 #   scripts/train_next_model.sh                    models/tiny_next.pt          (memory, seed 0)
 #   MEMORY=0 scripts/train_next_model.sh           models/tiny_next_nomem.pt    (buffer length 0, seed 0)
@@ -13,7 +13,7 @@
 # file is overwritten at every save (one file per run, not one per milestone). The frozen and updating
 # rows of the ablation are two inference modes of the same memory model (mempose-run with and
 # without --update-memory); the "none" row is the MEMORY=0 model.
-# tiny_next.pt used --threads 2 for its first 150 iterations and 1 thread since; --resume is
+# tiny_next.pt used --threads 2 for its first 150 iterations and from 2600, 1 thread between; --resume is
 # bit-exact for the same code, CPU and thread count (the point-branch rewrite after iteration 2000
 # computes the same function to float rounding, and a different CPU rounds differently, so a
 # continuation is not bit-identical to what the old code or machine would have done).
@@ -24,6 +24,7 @@ BIN=.venv/bin
 D=out/data
 SEED=${SEED:-0}
 MEMORY=${MEMORY:-1}
+THREADS=${THREADS:-1}  # 2 when nothing else runs on a 2-core machine; 1 each for two runs side by side
 NAME=tiny_next
 MEMORY_ARGS=()
 if [ "$MEMORY" = 0 ]; then NAME+=_nomem; MEMORY_ARGS=(--memory-length 0); fi
@@ -32,9 +33,9 @@ if [ "$SEED" != 0 ]; then NAME+=_s$SEED; fi
 [ -d "$D/train_a" ] || "$BIN/mempose-synth" --out "$D/train_a" --frames 600 --seed 1 --split train --no-progress -q
 [ -d "$D/train_b" ] || "$BIN/mempose-synth" --out "$D/train_b" --frames 600 --seed 2 --split train --no-progress -q
 [ -d "$D/heldout" ] || "$BIN/mempose-synth" --out "$D/heldout" --frames 60 --seed 100 --split test --no-progress -q
-OMP_NUM_THREADS=1 "$BIN/mempose-train" --preset tiny --data "$D/train_a" --data "$D/train_b" \
+OMP_NUM_THREADS=$THREADS "$BIN/mempose-train" --preset tiny --data "$D/train_a" --data "$D/train_b" \
     --iters "${ITERS:-4000}" --schedule-iters 4000 --cycles 2 \
-    --batch 12 --seed "$SEED" "${MEMORY_ARGS[@]}" --save-every 50 --log-every 10 --threads 1 \
+    --batch 12 --seed "$SEED" "${MEMORY_ARGS[@]}" --save-every 50 --log-every 10 --threads "$THREADS" \
     --val-data "$D/heldout" --val-every 200 --out "models/$NAME.pt" --log "models/$NAME.train.log.jsonl" \
     --no-progress --resume
 "$BIN/python" scripts/plot_learning_curve.py "models/$NAME.train.log.jsonl" models/tiny.train.log.jsonl \
