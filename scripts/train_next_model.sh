@@ -13,7 +13,7 @@
 # file is overwritten at every save (one file per run, not one per milestone). The frozen and updating
 # rows of the ablation are two inference modes of the same memory model (mempose-run with and
 # without --update-memory); the "none" row is the MEMORY=0 model.
-# tiny_next.pt used --threads 2 for its first 150 iterations and from 2600, 1 thread between; --resume is
+# tiny_next.pt used --threads 2 for iterations 0-150 and 2600-2800, 1 thread otherwise; --resume is
 # bit-exact for the same code, CPU and thread count (the point-branch rewrite after iteration 2000
 # computes the same function to float rounding, and a different CPU rounds differently, so a
 # continuation is not bit-identical to what the old code or machine would have done).
