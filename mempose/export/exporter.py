@@ -222,9 +222,11 @@ def export_model(
             if verify:
                 interrupts.check()
                 log("verifying onnxruntime + NumPy bank against torch (frozen and updating memory):")
-                diffs = verify_export(model, staged, frames=verify_frames, log=log)
+                rechecked: list[str] = []
+                diffs = verify_export(model, staged, frames=verify_frames, log=log, rechecked=rechecked)
                 verified = all(v <= VERIFY_TOLERANCE for v in diffs.values())
-                data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs}
+                data["verification"] = {"passed": verified, "tolerance": VERIFY_TOLERANCE, "max_abs_diff": diffs,
+                                        "rechecked_with_onnx_keypoints": rechecked}
                 write_manifest(staged, data)
             int8_report = None
             if (int8 or int8_force) and verified is False:

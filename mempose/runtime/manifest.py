@@ -331,7 +331,9 @@ MANIFEST_SCHEMA: Check = record(
         "verification": nullable(record({"passed": boolean(), "tolerance": number(minimum=0),
                                          # inf: the bank's fill differed (see exporter.verify_export)
                                          "max_abs_diff": mapping(number(minimum=0, infinite_ok=True),
-                                                                 nonempty=True)})),
+                                                                 nonempty=True)},
+                                        # batches told apart from an error (mempose.export.verify)
+                                        optional={"rechecked_with_onnx_keypoints": list_of(text())})),
     },
     optional={"int8": record({"graphs": mapping(file_name(), keys=text(GRAPH_NAMES), nonempty=True),
                               "options": mapping(anything()), "accuracy": nullable(mapping(anything())),
