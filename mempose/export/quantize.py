@@ -23,9 +23,9 @@ Decisions (their measurements: docs/performance.md, "Measurements behind the def
   kernel (im2col + integer GEMM), so int8 Convs are slower than onnxruntime's NCHWc fp32 ``Conv`` and
   less accurate (a ``Gemm``, such as GAFA's neighbour layers, is quantized as a MatMul).
 * The MatMuls of the point branch, the keypoint detector and the aggregation (GAFA) stay fp32
-  (``FP32_SCOPES``), so int8 covers the image branch's (DINOv2's) and the few outside the branches. The point branch carries coordinates and
-  local geometry, and quantized it moved the shipped model's poses about five times farther from fp32
-  than the rest of the encoder did. A better trained model was more sensitive: tiny_next at iteration
+  (``FP32_SCOPES``), so int8 covers the image branch's (DINOv2's) and the few outside the branches.
+  The point branch carries coordinates and local geometry, and quantized it moved the shipped model's
+  poses about five times farther from fp32 than the rest of the encoder did. A better trained model was more sensitive: tiny_next at iteration
   2000 passed the check only with the keypoint detector and the aggregation in fp32 too
   (docs/shipped_model.md). Keeping those two fp32 costs almost no speed: on the AMX Xeon their
   branches ran 46.7 / 68.3 ms per 4-object vits14 batch in fp32 and 46.4 / 66.0 ms in int8
@@ -36,8 +36,8 @@ Decisions (their measurements: docs/performance.md, "Measurements behind the def
   then buys smaller weight files only.
 * ``REDUCE_RANGE = True``: without VNNI, ``vpmaddubsw`` adds two u8 x s8 products into a saturating
   int16, which overflows when both operands are near full range; 7-bit weights (+-64) cannot
-  saturate (255 * 64 * 2 < 32767). The saturation is real (the shipped tiny model fails the check
-  without it), and on VNNI CPUs 7-bit weights cost little.
+  saturate (255 * 64 * 2 < 32767). The saturation is real (the shipped tiny model failed the check
+  without it, when its keypoint detector and GAFA were still quantized), and on VNNI CPUs 7-bit weights cost little.
 * Not used: onnxruntime's ``quant_pre_process``. Its symbolic shape inference fails on the encoder
   (an assertion in ``_infer_Reshape`` on the data-dependent reshapes); without it, it only turns
   ``Constant`` nodes into initializers, which changes nothing the quantizer does.
@@ -126,7 +126,7 @@ def vector_weight_matmuls(path: Path) -> list[str]:
             if node.op_type == "MatMul" and node.input[1] in ranks and ranks[node.input[1]] != 2]
 
 
-# Name scopes (exported node-name prefixes) whose MatMuls stay fp32; see the module docstring.
+# Name scopes (exported node-name prefixes) whose MatMuls and Gemms stay fp32; see the module docstring.
 FP32_SCOPES: tuple[str, ...] = ("/point_branch/", "/keypoint_detector/", "/aggregation/")
 
 
