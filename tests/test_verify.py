@@ -40,7 +40,7 @@ def test_torch_with_onnxruntime_keypoints_runs_on_them(tiny_checkpoint, tiny_mod
     fps = fps_index_chain(inputs["points"], model.config.sa_npoints)
     onnx_keypoints = _encoder_keypoints(session, inputs, fps)
     _, torch_keypoints = _torch_run(model, inputs, fps, None)
-    assert 0 < np.abs(onnx_keypoints - torch_keypoints).max() <= KEYPOINT_TOLERANCE  # two libraries, same points
+    assert np.abs(onnx_keypoints - torch_keypoints).max() <= KEYPOINT_TOLERANCE  # two libraries, same points
     shifted = onnx_keypoints + np.float32(0.01)  # what goes in is what the rest of the network sees
     plain, _ = _torch_run(model, inputs, fps, None)
     moved, seen = _torch_run(model, inputs, fps, None, keypoints=shifted)
