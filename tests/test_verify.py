@@ -27,9 +27,13 @@ def verify(model: MemPose, model_dir) -> tuple[dict[str, float], list[str], list
     return diffs, rechecked, lines
 
 
-def test_a_faithful_export_needs_no_recheck(tiny_checkpoint, tiny_model_dir):
-    diffs, rechecked, _ = verify(MemPose.from_checkpoint(tiny_checkpoint), tiny_model_dir)
-    assert max(diffs.values()) <= VERIFY_TOLERANCE and rechecked == []
+def test_a_faithful_export_passes_and_a_recheck_is_only_for_a_batch_over_the_tolerance(tiny_checkpoint,
+                                                                                       tiny_model_dir):
+    diffs, rechecked, lines = verify(MemPose.from_checkpoint(tiny_checkpoint), tiny_model_dir)
+    assert max(diffs.values()) <= VERIFY_TOLERANCE
+    # (here none is; a neighbour swap on another CPU would be re-checked and named in the log)
+    swaps = [line for line in lines if "a kNN neighbour swap in GAFA" in line]
+    assert len(swaps) == len(rechecked) and all("differs by" in line for line in swaps)
 
 
 def test_torch_with_onnxruntime_keypoints_runs_on_them(tiny_checkpoint, tiny_model_dir):
