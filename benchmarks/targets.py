@@ -11,7 +11,6 @@ the count of runs it holds in is printed beside it. Reads only JSON files (cappe
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -21,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mempose.cli_common import OneLineParser, UsageError, run_cli
 
 MAX_RESULT_BYTES = 16 << 20  # an fps.py result is ~20 KB
 FAST_PATHS = ("onnx_int8", "openvino_fp32", "openvino_bf16")
@@ -79,23 +80,19 @@ TARGETS: tuple[Target, ...] = (
 )
 
 
-class TargetsUsageError(ValueError):
-    pass
-
-
 def read_run(path: Path) -> dict[str, Any]:
     """One fps.py result; a missing, huge or non-JSON file is a usage error naming it."""
     try:
         size = path.stat().st_size
         if size > MAX_RESULT_BYTES:
-            raise TargetsUsageError(f"{path}: {size} bytes is not an fps.py result (at most {MAX_RESULT_BYTES})")
+            raise UsageError(f"{path}: {size} bytes is not an fps.py result (at most {MAX_RESULT_BYTES})")
         run = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise TargetsUsageError(f"{path}: {exc.strerror or exc}") from None
+        raise UsageError(f"{path}: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TargetsUsageError(f"{path}: not an fps.py JSON result ({exc})") from None
+        raise UsageError(f"{path}: not an fps.py JSON result ({exc})") from None
     if not isinstance(run, dict) or not isinstance(run.get("torch_ms_per_object"), (int, float)):
-        raise TargetsUsageError(f"{path}: not an fps.py JSON result (no torch_ms_per_object)")
+        raise UsageError(f"{path}: not an fps.py JSON result (no torch_ms_per_object)")
     return run
 
 
@@ -141,20 +138,19 @@ def report(runs: list[dict[str, Any]]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    return run_cli("targets.py", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = OneLineParser(prog="targets.py", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="fps.py --json files of repeated runs (same preset and settings)")
     args = parser.parse_args(argv)
-    try:
-        runs = [read_run(Path(p)) for p in args.runs]
-        presets = {(r.get("preset"), json.dumps(r.get("settings", {}).get("objects_per_batch"))) for r in runs}
-        if len(presets) > 1:
-            raise TargetsUsageError(f"the runs mix presets or batch sizes {sorted(presets)}; compare like with like")
-    except TargetsUsageError as exc:
-        print(f"targets.py: {exc}", file=sys.stderr)
-        return 2
+    runs = [read_run(Path(p)) for p in args.runs]
+    presets = {(r.get("preset"), json.dumps(r.get("settings", {}).get("objects_per_batch"))) for r in runs}
+    if len(presets) > 1:
+        raise UsageError(f"the runs mix presets or batch sizes {sorted(presets)}; compare like with like")
     print("\n".join(report(runs)))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,42 +11,39 @@ size; a file that is not a mempose-eval result is a one-line error, exit 2.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from pathlib import Path
 
+from mempose.cli_common import OneLineParser, UsageError, run_cli
+
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
 MAX_METRICS_BYTES = 1 << 20  # a mempose-eval --json file is a few KB
-
-
-class TableUsageError(ValueError):
-    pass
 
 
 def read_metrics(path: Path) -> dict:
     try:
         if path.stat().st_size > MAX_METRICS_BYTES:
-            raise TableUsageError(f"{path}: larger than {MAX_METRICS_BYTES} bytes, not a mempose-eval result")
+            raise UsageError(f"{path}: larger than {MAX_METRICS_BYTES} bytes, not a mempose-eval result")
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise TableUsageError(f"{path}: {exc.strerror or exc}") from None
+        raise UsageError(f"{path}: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TableUsageError(f"{path}: not JSON ({exc})") from None
+        raise UsageError(f"{path}: not JSON ({exc})") from None
     if not (isinstance(data, dict) and isinstance(data.get("mean"), dict) and isinstance(data.get("per_class"), dict)
             and all(isinstance(data["mean"].get(m), (int, float)) for m in METRICS)):
-        raise TableUsageError(f"{path}: not a mempose-eval --json result (no mean {', '.join(METRICS)})")
+        raise UsageError(f"{path}: not a mempose-eval --json result (no mean {', '.join(METRICS)})")
     values = [data["mean"][m] for m in METRICS] + [c.get("10deg5cm") for c in data["per_class"].values()]
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
-        raise TableUsageError(f"{path}: a metric is missing or not finite")
+        raise UsageError(f"{path}: a metric is missing or not finite")
     return data
 
 
 def parse_row(text: str) -> tuple[str, list[Path]]:
     label, sep, files = text.partition("=")
     if not sep or not label.strip() or not files.strip():
-        raise TableUsageError(f"{text!r}: expected LABEL=FILE[,FILE...]")
+        raise UsageError(f"{text!r}: expected LABEL=FILE[,FILE...]")
     return label.strip(), [Path(f) for f in files.split(",") if f]
 
 
@@ -68,17 +65,16 @@ def table(rows: list[tuple[str, list[dict]]]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    return run_cli("ablation_table.py", lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = OneLineParser(prog="ablation_table.py", description=__doc__.splitlines()[0])
     parser.add_argument("rows", nargs="+", help="LABEL=FILE[,FILE...] (one mempose-eval --json file per seed)")
     args = parser.parse_args(argv)
-    try:
-        rows = [(label, [read_metrics(p) for p in paths]) for label, paths in map(parse_row, args.rows)]
-    except TableUsageError as exc:
-        print(f"ablation_table.py: {exc}", file=sys.stderr)
-        return 2
+    rows = [(label, [read_metrics(p) for p in paths]) for label, paths in map(parse_row, args.rows)]
     print("\n".join(table(rows)))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

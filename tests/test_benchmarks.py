@@ -93,6 +93,9 @@ def test_targets_refuses_what_is_not_an_fps_result(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "targets.py"), str(bad),
                            str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not an fps.py JSON result" in done.stderr
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "targets.py")], capture_output=True, text=True,
+                          timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and done.stderr.startswith("targets.py: ")
 
 
 def test_encoder_branch_of_a_node_fused_by_onnxruntime_is_its_scope(monkeypatch):

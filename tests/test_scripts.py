@@ -43,6 +43,9 @@ def test_ablation_table_refuses_what_is_not_an_eval_result(tmp_path):
     for arg in (f"x={bad}", "no-equals-sign", f"x={tmp_path / 'missing.json'}"):
         done = script("ablation_table.py", arg)
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, (arg, done.stderr)
+    done = script("ablation_table.py")  # argparse's own errors are one line too
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "ablation_table.py: the following arguments are required: rows (see --help)"]
 
 
 @pytest.mark.parametrize("log", LOGS[:1], ids=lambda p: p.name)
