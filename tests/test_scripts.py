@@ -1,5 +1,5 @@
 """scripts/: the learning-curve plot and the ablation table, run as the README runs them, on the
-committed training logs and mempose-eval results."""
+committed training logs and mempose-eval results; the evaluation script on a real export and run."""
 from __future__ import annotations
 
 import json
@@ -59,3 +59,29 @@ def test_learning_curve_is_a_png_and_is_never_written_over_unasked(tmp_path, log
     again = script("plot_learning_curve.py", str(log), "-o", str(out))
     assert again.returncode == 2 and "exists; pass --overwrite" in again.stderr and out.read_bytes() == before
     assert script("plot_learning_curve.py", str(log), "-o", str(out), "--overwrite").returncode == 0
+
+
+def evaluate(checkpoint: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    import os
+    return subprocess.run(["bash", str(ROOT / "scripts" / "evaluate_next_model.sh"), checkpoint], capture_output=True,
+                          text=True, timeout=600, cwd=ROOT, env={**os.environ, **env})
+
+
+def test_evaluate_next_model_writes_both_memory_rows_and_refuses_a_missing_checkpoint(
+        tmp_path, tiny_checkpoint, rendered_frames):
+    env = {"EVAL_DIR": str(tmp_path / "eval"), "HELDOUT": str(rendered_frames)}
+    done = evaluate(str(tiny_checkpoint), env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {}
+    for mode in ("frozen", "update"):
+        rows[mode] = json.loads((tmp_path / "eval" / "tiny" / f"{mode}.metrics.json").read_text())
+        assert set(rows[mode]["per_class"]) and "10deg5cm" in rows[mode]["mean"]
+    assert not (tmp_path / "eval" / "tiny" / "none.metrics.json").exists()
+    rotations = {mode: [obj["R"] for line in (tmp_path / "eval" / "tiny" / f"run_{mode}" / "poses.jsonl").open()
+                        for obj in json.loads(line)["objects"]] for mode in ("frozen", "update")}
+    assert len(rotations["frozen"]) == len(rotations["update"]) > 0
+    assert rotations["frozen"] != rotations["update"]  # the warm random memory is updated and read
+    again = evaluate(str(tiny_checkpoint), env)  # a rerun replaces its own outputs
+    assert again.returncode == 0, again.stderr[-2000:]
+    missing = evaluate(str(tmp_path / "missing.pt"), env)
+    assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
