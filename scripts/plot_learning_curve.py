@@ -5,7 +5,7 @@ Top: the weighted loss terms (pose, nocs, rec, total) against iterations, log sc
 held-out metrics the run logged with ``--val-data`` (median rotation error per class, degrees, and the
 mean share within 10 degrees 5 cm and 5 degrees 2 cm). Several logs may be given (one line style each).
 
-    .venv/bin/python scripts/plot_learning_curve.py models/tiny.train.log.jsonl -o models/tiny.curve.png
+    .venv/bin/python scripts/plot_learning_curve.py models/tiny_next.train.log.jsonl models/tiny_700.train.log.jsonl -o out/curve.png
 """
 from __future__ import annotations
 

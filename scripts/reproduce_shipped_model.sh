@@ -1,34 +1,36 @@
 #!/usr/bin/env bash
-# Rebuilds the shipped tiny model and the README's accuracy tables from scratch on a CPU machine:
-# training data (1200 synthetic frames, seeds 1 and 2), the held-out test set (60 frames of instances
-# never used in training, seed 100), two trainings run side by side (with memory: the shipped
-# models/tiny.pt; without memory: the buffer-length-0 baseline), export and evaluation in frozen and
-# updating memory mode. About 65 minutes on 2 cores (each training gets one core).
+# Rebuilds the shipped tiny model and the README's accuracy table from scratch on a CPU machine, under
+# out/ (models/ is not touched): the training data (1200 synthetic frames, seeds 1 and 2) and the
+# held-out test set (60 frames of instances never used in training, seed 100), the recipe of
+# scripts/train_next_model.sh run twice side by side (with memory: models/tiny.pt; without memory:
+# the buffer-length-0 baseline), then export and evaluation (frozen and updating memory, and none).
+# About 4000 x 4.3 s = 4.8 hours on 2 cores (each training gets one). Interrupted, run it again: the
+# trainings continue from their last save (every 50 iterations) and the rest is redone.
+# Bit-identical weights need the same CPU and thread count; models/tiny.pt itself was trained across
+# three sessions on two machines, with 2 threads for iterations 0-150 and 2600-2800 (models/README.md).
 set -euo pipefail
-# Every command takes --overwrite: a rerun replaces this script's own earlier outputs (and only those).
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
 D=out/data
 T=out/train
 mkdir -p "$D" "$T"
-"$BIN/mempose-synth" --out "$D/train_a" --frames 600 --seed 1 --split train --no-progress --overwrite &
-"$BIN/mempose-synth" --out "$D/train_b" --frames 600 --seed 2 --split train --no-progress --overwrite &
-wait
-"$BIN/mempose-synth" --out "$D/heldout" --frames 60 --seed 100 --split test --no-progress --overwrite
-COMMON=(--preset tiny --data "$D/train_a" --data "$D/train_b" --iters 700 --batch 12 --seed 0
-        --save-every 50 --log-every 10 --threads 1 --overwrite)
-OMP_NUM_THREADS=1 "$BIN/mempose-train" "${COMMON[@]}" --out "$T/tiny_mem.pt" --log "$T/tiny_mem.log.jsonl" &
-OMP_NUM_THREADS=1 "$BIN/mempose-train" "${COMMON[@]}" --memory-length 0 --out "$T/tiny_nomem.pt" \
-    --log "$T/tiny_nomem.log.jsonl" &
-wait
-for name in tiny_mem tiny_nomem; do
-  "$BIN/mempose-export" "$T/$name.pt" -o "$T/${name}_onnx" --overwrite
+# the data: byte for byte what train_next_model.sh would write (it only writes what is missing)
+[ -d "$D/train_a" ] || "$BIN/mempose-synth" --out "$D/train_a" --frames 600 --seed 1 --split train --no-progress -q &
+a=$!
+[ -d "$D/train_b" ] || "$BIN/mempose-synth" --out "$D/train_b" --frames 600 --seed 2 --split train --no-progress -q &
+b=$!
+wait "$a"; wait "$b"  # each by its pid: a plain `wait` would hide a failure
+[ -d "$D/heldout" ] || "$BIN/mempose-synth" --out "$D/heldout" --frames 60 --seed 100 --split test --no-progress -q
+OUT_DIR=$T scripts/train_next_model.sh > "$T/tiny_next.out" 2>&1 &
+a=$!
+OUT_DIR=$T MEMORY=0 scripts/train_next_model.sh > "$T/tiny_next_nomem.out" 2>&1 &
+b=$!
+for pid in "$a" "$b"; do
+  wait "$pid" || { echo "a training failed: see $T/tiny_next*.out" >&2; exit 1; }
 done
-"$BIN/mempose-run" --images "$D/heldout" --model "$T/tiny_mem_onnx" --out "$T/eval_frozen" --overwrite --no-progress
-"$BIN/mempose-run" --images "$D/heldout" --model "$T/tiny_mem_onnx" --out "$T/eval_update" --overwrite --no-progress \
-    --update-memory
-"$BIN/mempose-run" --images "$D/heldout" --model "$T/tiny_nomem_onnx" --out "$T/eval_nomem" --overwrite --no-progress
-for run in eval_nomem eval_frozen eval_update; do
-  echo "== $run"
-  "$BIN/mempose-eval" "$T/$run/results" --json "$T/$run.metrics.json" --overwrite
+for name in tiny_next tiny_next_nomem; do
+  EVAL_DIR=$T/eval scripts/evaluate_next_model.sh "$T/$name.pt"
 done
+E=$T/eval
+"$BIN/python" scripts/ablation_table.py "none=$E/tiny_next_nomem/none.metrics.json" \
+    "frozen=$E/tiny_next/frozen.metrics.json" "updating=$E/tiny_next/update.metrics.json"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The run meant to replace models/tiny.pt (issue 14: leave the mean-yaw plateau) and its memory
-# ablation, all from one recipe: the tiny preset on the same 1200 synthetic frames as the shipped
-# model, laid over 4000 iterations with two triangular2 learning-rate cycles (peaks at 1000 and
+# The recipe of the shipped models/tiny.pt (since 2026-12-22; issue 14: leave the mean-yaw plateau) and
+# of its memory ablation: the tiny preset on the 1200 synthetic frames of the 700-iteration model
+# shipped before, laid over 4000 iterations with two triangular2 learning-rate cycles (peaks at 1000 and
 # 3000), batch 12, one CPU thread (THREADS=2 when nothing else runs), held-out metrics every 200 iterations.
 #
 #   scripts/train_next_model.sh                    models/tiny_next.pt          (memory, seed 0)
@@ -9,6 +9,8 @@
 #   SEED=1 scripts/train_next_model.sh             models/tiny_next_s1.pt       (memory, seed 1)
 #   MEMORY=0 SEED=1 scripts/train_next_model.sh    models/tiny_next_nomem_s1.pt
 #
+# OUT_DIR=DIR writes the run's checkpoint, log and curve there instead of models/ (what
+# scripts/reproduce_shipped_model.sh does). models/tiny.pt is a byte copy of models/tiny_next.pt at 4000.
 # Each run continues its checkpoint when it exists (--resume) and appends to its log; the checkpoint
 # file is overwritten at every save (one file per run, not one per milestone). The frozen and updating
 # rows of the ablation are two inference modes of the same memory model (mempose-run with and
@@ -26,6 +28,8 @@ SEED=${SEED:-0}
 MEMORY=${MEMORY:-1}
 THREADS=${THREADS:-1}  # 2 when nothing else runs on a 2-core machine; 1 each for two runs side by side
 NAME=tiny_next
+OUT_DIR=${OUT_DIR:-models}
+mkdir -p "$OUT_DIR"
 MEMORY_ARGS=()
 if [ "$MEMORY" = 0 ]; then NAME+=_nomem; MEMORY_ARGS=(--memory-length 0); fi
 if [ "$SEED" != 0 ]; then NAME+=_s$SEED; fi
@@ -36,7 +40,7 @@ if [ "$SEED" != 0 ]; then NAME+=_s$SEED; fi
 OMP_NUM_THREADS=$THREADS "$BIN/mempose-train" --preset tiny --data "$D/train_a" --data "$D/train_b" \
     --iters "${ITERS:-4000}" --schedule-iters 4000 --cycles 2 \
     --batch 12 --seed "$SEED" "${MEMORY_ARGS[@]}" --save-every 50 --log-every 10 --threads "$THREADS" \
-    --val-data "$D/heldout" --val-every 200 --out "models/$NAME.pt" --log "models/$NAME.train.log.jsonl" \
+    --val-data "$D/heldout" --val-every 200 --out "$OUT_DIR/$NAME.pt" --log "$OUT_DIR/$NAME.train.log.jsonl" \
     --no-progress --resume
-"$BIN/python" scripts/plot_learning_curve.py "models/$NAME.train.log.jsonl" models/tiny.train.log.jsonl \
-    -o "models/$NAME.curve.png" --overwrite --title "tiny: $NAME (4000-iteration recipe) vs the shipped 700"
+"$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$NAME.train.log.jsonl" models/tiny_700.train.log.jsonl \
+    -o "$OUT_DIR/$NAME.curve.png" --overwrite --title "tiny: $NAME (4000-iteration recipe) vs the 700-iteration model shipped before"
