@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "its checksum, shape, strategy and categories are checked against the model")
     parser.add_argument("--save-memory", default=None,
                         help="write the bank to this file at the end (atomically; never the model's own)")
-    parser.add_argument("--vis", action="store_true", help="draw boxes and axes into OUT/vis/")
+    parser.add_argument("--vis", action="store_true", help="draw boxes and axes into OUT/vis/ (with labels: the ground truth too, white)")
     camera = parser.add_mutually_exclusive_group()
     camera.add_argument("--intrinsics", default=None,
                         help="fx,fy,cx,cy of the colour camera in pixels (default: camera.json; NOCS layout: "

@@ -413,10 +413,12 @@ class Runner:
     def draw(self, frame: Frame, objects: list[dict], name: str) -> None:
         import cv2
 
-        from mempose.runtime.visualize import CATEGORY_COLOURS, draw_pose
+        from mempose.runtime.visualize import CATEGORY_COLOURS, draw_ground_truth, draw_pose
 
         image = np.ascontiguousarray(frame.rgb[:, :, ::-1])
         intr = frame.intrinsics
+        if frame.gt is not None:  # under the predictions, so that both stay visible
+            draw_ground_truth(image, frame.gt, (intr.fx, intr.fy, intr.cx, intr.cy))
         categories = self.predictor.categories
         for obj in objects:
             if obj["status"] != "ok":
