@@ -106,3 +106,14 @@ def test_encoder_branch_of_a_node_fused_by_onnxruntime_is_its_scope(monkeypatch)
     assert fps.branch_of("fused /aggregation/blocks.0/Gemm") == "aggregation"  # Gemm + Relu fused at load
     assert fps.branch_of("fused /point_branch/sa_layers.0/MatMul") == "point"
     assert fps.branch_of("ReorderOutput") == fps.OTHER_BRANCH
+
+
+def test_run_targets_refuses_an_existing_output_folder_before_any_work(tmp_path):
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "vits14_run1.json").write_text("{}")
+    done = subprocess.run(["bash", str(ROOT / "benchmarks" / "run_targets.sh"), str(earlier)], capture_output=True,
+                          text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and "exists" in done.stderr
+    assert [p.name for p in earlier.iterdir()] == ["vits14_run1.json"]
+    assert (earlier / "vits14_run1.json").read_text() == "{}"
