@@ -19,9 +19,7 @@ if [ $# -ne 1 ] || [ ! -f "$1" ]; then
 fi
 BIN=.venv/bin
 D=${HELDOUT:-out/data/heldout}
-if [ -z "${HELDOUT:-}" ] && [ ! -f "$D/dataset.json" ]; then
-  "$BIN/mempose-synth" --out "$D" --frames 60 --seed 100 --split test --no-progress -q
-fi
+if [ -z "${HELDOUT:-}" ]; then scripts/next_model_data.sh heldout; fi
 NAME=$(basename "$1" .pt)
 E=${EVAL_DIR:-out/eval}/$NAME
 mkdir -p "$E"

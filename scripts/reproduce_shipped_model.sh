@@ -11,16 +11,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
-D=out/data
 T=out/train
-mkdir -p "$D" "$T"
-# the data: byte for byte what train_next_model.sh would write (it only writes what is missing)
-[ -f "$D/train_a/dataset.json" ] || "$BIN/mempose-synth" --out "$D/train_a" --frames 600 --seed 1 --split train --no-progress -q &
-a=$!
-[ -f "$D/train_b/dataset.json" ] || "$BIN/mempose-synth" --out "$D/train_b" --frames 600 --seed 2 --split train --no-progress -q &
-b=$!
-wait "$a"; wait "$b"  # each by its pid: a plain `wait` would hide a failure
-[ -f "$D/heldout/dataset.json" ] || "$BIN/mempose-synth" --out "$D/heldout" --frames 60 --seed 100 --split test --no-progress -q
+mkdir -p "$T"
+scripts/next_model_data.sh  # before the trainings, so that they do not both write it
 OUT_DIR=$T scripts/train_next_model.sh > "$T/tiny_next.out" 2>&1 &
 a=$!
 OUT_DIR=$T MEMORY=0 scripts/train_next_model.sh > "$T/tiny_next_nomem.out" 2>&1 &

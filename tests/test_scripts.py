@@ -3,6 +3,7 @@ committed training logs and mempose-eval results; the evaluation script on a rea
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -85,3 +86,14 @@ def test_evaluate_next_model_writes_both_memory_rows_and_refuses_a_missing_check
     assert again.returncode == 0, again.stderr[-2000:]
     missing = evaluate(str(tmp_path / "missing.pt"), env)
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
+
+
+def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_path):
+    (tmp_path / "scripts").mkdir()  # a copy of the script in an empty root: out/data must stay unwritten
+    shutil.copy(ROOT / "scripts" / "next_model_data.sh", tmp_path / "scripts")
+    (tmp_path / ".venv").symlink_to(ROOT / ".venv", target_is_directory=True)
+    done = subprocess.run(["bash", str(tmp_path / "scripts" / "next_model_data.sh"), "heldout", "bogus"],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "next_model_data.sh: unknown part 'bogus' (train or heldout)"]
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The data of the shipped model's recipe, written where missing (mempose-synth is deterministic for a
+# seed, so a rewrite is byte for byte the same): 1200 training frames (out/data/train_a, train_b:
+# seeds 1 and 2, the same 32 instances per class) and the 60 held-out frames of unseen instances
+# (out/data/heldout, seed 100). Used by train_next_model.sh, evaluate_next_model.sh and
+# reproduce_shipped_model.sh.
+# A folder counts as written when its dataset.json exists (mempose-synth writes it last). A folder
+# without one is an interrupted mempose-synth, which refuses to write there (remove the folder, then
+# run again) rather than leave part of the frames to train or evaluate on.
+#
+#   scripts/next_model_data.sh [train] [heldout]    (both when none is named)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=.venv/bin
+D=out/data
+WANT=("$@")
+[ ${#WANT[@]} -gt 0 ] || WANT=(train heldout)
+for part in "${WANT[@]}"; do  # every name is checked before anything is written
+  case $part in
+    train | heldout) ;;
+    *) echo "next_model_data.sh: unknown part '$part' (train or heldout)" >&2; exit 2 ;;
+  esac
+done
+synth() {  # DIR FRAMES SEED SPLIT
+  [ -f "$D/$1/dataset.json" ] || "$BIN/mempose-synth" --out "$D/$1" --frames "$2" --seed "$3" --split "$4" \
+      --no-progress -q
+}
+for part in "${WANT[@]}"; do
+  case $part in
+    train)  # the two halves on the two cores, each waited for by its pid (a plain `wait` hides a failure)
+      synth train_a 600 1 train & a=$!
+      synth train_b 600 2 train & b=$!
+      wait "$a"; wait "$b" ;;
+    heldout) synth heldout 60 100 test ;;
+  esac
+done
