@@ -95,5 +95,5 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
     done = subprocess.run(["bash", str(tmp_path / "scripts" / "next_model_data.sh"), "heldout", "bogus"],
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
-        "next_model_data.sh: unknown part 'bogus' (train or heldout)"]
+        "next_model_data.sh: unknown part 'bogus' (train, heldout or wide)"]
     assert not (tmp_path / "out").exists()
