@@ -97,3 +97,76 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
         "next_model_data.sh: unknown part 'bogus' (train, heldout or wide)"]
     assert not (tmp_path / "out").exists()
+
+
+def _rotation(axis: str, degrees: float):
+    import numpy as np
+
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # y
+
+
+def test_rotation_errors_splits_tilt_and_yaw_per_class_and_handle_visibility(tmp_path):
+    """Known rotations in a real results pickle: tilt and signed yaw come back per class, the yaw only where it
+    is defined, each object paired with its own prediction (listed in another order), a missing one counted."""
+    import pickle
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    base = q * np.sign(np.linalg.det(q))  # some proper rotation as the true pose
+    # (class id, handle visible, true translation, tilt, yaw): NOCS ids camera 3, bottle 1, mug 6
+    objects = [(3, 1, (0.1, 0.0, 0.6), 5.0, 20.0), (3, 1, (-0.2, 0.1, 0.7), 2.0, -40.0),
+               (1, 1, (0.0, -0.1, 0.5), 3.0, 90.0), (6, 1, (0.2, 0.2, 0.8), 4.0, -70.0),
+               (6, 0, (-0.1, -0.2, 0.9), 6.0, 150.0), (6, 1, (0.3, -0.3, 1.0), 1.0, 5.0)]
+    gt_rts, pred_rts = [], []
+    for k, (_, _, t, tilt, yaw) in enumerate(objects):
+        scale = 0.2 + 0.05 * k
+        gt, pred = np.eye(4), np.eye(4)
+        gt[:3, :3], gt[:3, 3] = scale * base, t
+        pred[:3, :3] = 1.1 * scale * base @ _rotation("y", yaw) @ _rotation("x", tilt)
+        pred[:3, 3] = np.asarray(t) + 0.01
+        gt_rts.append(gt)
+        pred_rts.append(pred)
+    order = [4, 2, 0, 3, 1]  # the last mug has no prediction
+    result = {"gt_class_ids": np.array([o[0] for o in objects], dtype=np.int32),
+              "gt_RTs": np.array(gt_rts), "gt_scales": np.ones((6, 3)),
+              "gt_handle_visibility": np.array([o[1] for o in objects], dtype=np.int32),
+              "pred_class_ids": np.array([objects[i][0] for i in order], dtype=np.int32),
+              "pred_scores": np.ones(5, dtype=np.float32), "pred_RTs": np.array([pred_rts[i] for i in order]),
+              "pred_scales": np.ones((5, 3))}
+    (tmp_path / "results").mkdir()
+    with open(tmp_path / "results" / "0000.pkl", "wb") as handle:
+        pickle.dump(result, handle)
+    out = tmp_path / "table.json"
+    done = script("rotation_errors.py", str(tmp_path / "results"), "--json", str(out))
+    assert done.returncode == 0, done.stderr
+    table = json.loads(out.read_text())
+    assert set(table) == {"bottle", "camera", "mug (handle hidden)", "mug (handle visible)"}
+    camera = table["camera"]
+    assert camera["objects"] == 2 and camera["missing"] == 0
+    assert camera["tilt_median"] == pytest.approx(3.5, abs=1e-6)  # the mean of 5 and 2
+    assert camera["abs_yaw_median"] == pytest.approx(30.0, abs=1e-6)
+    assert camera["yaw_within_10"] == 0 and camera["yaw_within_30"] == 50 and camera["yaw_within_60"] == 100
+    assert camera["error_median"] > camera["abs_yaw_median"]  # the whole geodesic angle
+    bottle = table["bottle"]  # yaw free: the error is the tilt, no yaw columns
+    assert bottle["error_median"] == pytest.approx(3.0, abs=1e-6) and bottle["abs_yaw_median"] is None
+    visible = table["mug (handle visible)"]
+    assert visible["objects"] == 1 and visible["missing"] == 1
+    assert visible["abs_yaw_median"] == pytest.approx(70.0, abs=1e-6) and visible["yaw_within_60"] == 0
+    hidden = table["mug (handle hidden)"]
+    assert hidden["error_median"] == pytest.approx(6.0, abs=1e-6) and hidden["abs_yaw_median"] is None
+    assert "| camera | 2 | 0 |" in done.stdout
+
+    again = script("rotation_errors.py", str(tmp_path / "results"), "--json", str(out))
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--overwrite" in again.stderr
+    assert script("rotation_errors.py", str(tmp_path / "results"), "--json", str(out), "--overwrite").returncode == 0
+    foreign = tmp_path / "notes.json"
+    foreign.write_text('{"mine": 1}\n')
+    refused = script("rotation_errors.py", str(tmp_path / "results"), "--json", str(foreign), "--overwrite")
+    assert refused.returncode == 2 and "refusing" in refused.stderr and foreign.read_text() == '{"mine": 1}\n'
+    missing = script("rotation_errors.py", str(tmp_path / "nothing"))
+    assert missing.returncode == 2 and missing.stderr.count("\n") == 1
