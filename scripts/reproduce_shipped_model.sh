@@ -2,28 +2,30 @@
 # Rebuilds the shipped tiny model and the README's accuracy table from scratch on a CPU machine, under
 # out/ (models/ is not touched): the training data (1200 synthetic frames, seeds 1 and 2) and the
 # held-out test set (60 frames of instances never used in training, seed 100), the recipe of
-# scripts/train_next_model.sh run twice side by side (with memory: models/tiny.pt; without memory:
-# the buffer-length-0 baseline), then export and evaluation (frozen and updating memory, and none).
-# About 4000 x 4.3 s = 4.8 hours on 2 cores (each training gets one). Interrupted, run it again: the
-# trainings continue from their last save (every 50 iterations) and the rest is redone.
+# scripts/train_third_cycle.sh (train_next_model.sh to 4000, then the third cycle to 6000 on the
+# added 1200 frames of 256 instances per class) run twice side by side (with memory: models/tiny.pt;
+# without memory: the buffer-length-0 baseline), then export and evaluation (frozen and updating
+# memory, and none). About 6000 x 3-4 s = 5-7 hours on 2 cores (each training gets one).
+# Interrupted, run it again: the trainings continue from their last save (every 50 iterations) and
+# the rest is redone.
 # Bit-identical weights need the same CPU and thread count; models/tiny.pt itself was trained across
-# three sessions on two machines, with 2 threads for iterations 0-150 and 2600-2800 (models/README.md).
+# four sessions on two machines, with 2 threads for iterations 0-150 and 2600-2800 (models/README.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
 T=out/train
 mkdir -p "$T"
-scripts/next_model_data.sh  # before the trainings, so that they do not both write it
-OUT_DIR=$T scripts/train_next_model.sh > "$T/tiny_next.out" 2>&1 &
+scripts/next_model_data.sh train heldout wide  # before the trainings, so that they do not both write it
+OUT_DIR=$T scripts/train_third_cycle.sh > "$T/tiny_c3.out" 2>&1 &
 a=$!
-OUT_DIR=$T MEMORY=0 scripts/train_next_model.sh > "$T/tiny_next_nomem.out" 2>&1 &
+OUT_DIR=$T MEMORY=0 scripts/train_third_cycle.sh > "$T/tiny_c3_nomem.out" 2>&1 &
 b=$!
 for pid in "$a" "$b"; do
-  wait "$pid" || { echo "a training failed: see $T/tiny_next*.out" >&2; exit 1; }
+  wait "$pid" || { echo "a training failed: see $T/tiny_c3*.out" >&2; exit 1; }
 done
-for name in tiny_next tiny_next_nomem; do
+for name in tiny_c3 tiny_c3_nomem; do
   EVAL_DIR=$T/eval scripts/evaluate_next_model.sh "$T/$name.pt"
 done
 E=$T/eval
-"$BIN/python" scripts/ablation_table.py "none=$E/tiny_next_nomem/none.metrics.json" \
-    "frozen=$E/tiny_next/frozen.metrics.json" "updating=$E/tiny_next/update.metrics.json"
+"$BIN/python" scripts/ablation_table.py "none=$E/tiny_c3_nomem/none.metrics.json" \
+    "frozen=$E/tiny_c3/frozen.metrics.json" "updating=$E/tiny_c3/update.metrics.json"
