@@ -39,6 +39,11 @@ if [ ! -f "$OUT_DIR/$NAME.pt" ]; then
     # ITERS here is the third cycle's end, not the source's
     ITERS=4000 SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR scripts/train_next_model.sh
   fi
+  held=$(iterations "$SOURCE")
+  if [ "$held" != 4000 ]; then  # e.g. a source trained past 4000 with ITERS: another schedule position
+    echo "train_third_cycle.sh: $SOURCE holds $held iterations; the third cycle starts from 4000" >&2
+    exit 2
+  fi
   cp "$SOURCE" "$OUT_DIR/$NAME.pt.partial"  # a copy cut short never passes for the start of the cycle
   mv "$OUT_DIR/$NAME.pt.partial" "$OUT_DIR/$NAME.pt"
 fi

@@ -3,6 +3,7 @@ committed training logs and mempose-eval results; the evaluation script on a rea
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -98,6 +99,24 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
         "next_model_data.sh: unknown part 'bogus' (train, heldout or wide)"]
     assert not (tmp_path / "out").exists()
 
+
+
+def test_third_cycle_refuses_a_source_that_is_not_at_4000_and_writes_nothing(tmp_path):
+    """A source trained past 4000 sits elsewhere in the schedule: refused (exit 2, one line) before any copy."""
+    import torch
+
+    from mempose.model.checkpoint import read_checkpoint
+
+    payload = read_checkpoint(ROOT / "models" / "tiny_next.pt")
+    payload["train_meta"] = {**payload["train_meta"], "iterations": 4400}
+    models = tmp_path / "models"
+    models.mkdir()
+    torch.save(payload, models / "tiny_next.pt")
+    done = subprocess.run(["bash", str(ROOT / "scripts" / "train_third_cycle.sh")], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "OUT_DIR": str(models)})
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"train_third_cycle.sh: {models / 'tiny_next.pt'} holds 4400 iterations; the third cycle starts from 4000"]
+    assert sorted(p.name for p in models.iterdir()) == ["tiny_next.pt"]
 
 def _rotation(axis: str, degrees: float):
     import numpy as np
