@@ -24,22 +24,10 @@
 # Ctrl-C or a kill loses at most the 50 iterations since the last save; run the script again to go on.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=.venv/bin
-D=out/data
-SEED=${SEED:-0}
-MEMORY=${MEMORY:-1}
-THREADS=${THREADS:-1}  # 2 when nothing else runs on a 2-core machine; 1 each for two runs side by side
-NAME=tiny_next
-OUT_DIR=${OUT_DIR:-models}
+source scripts/next_model_run.sh
+NAME=tiny_next$RUN_SUFFIX
 mkdir -p "$OUT_DIR"
-MEMORY_ARGS=()
-if [ "$MEMORY" = 0 ]; then NAME+=_nomem; MEMORY_ARGS=(--memory-length 0); fi
-if [ "$SEED" != 0 ]; then NAME+=_s$SEED; fi
 scripts/next_model_data.sh
-OMP_NUM_THREADS=$THREADS "$BIN/mempose-train" --preset tiny --data "$D/train_a" --data "$D/train_b" \
-    --iters "${ITERS:-4000}" --schedule-iters 4000 --cycles 2 \
-    --batch 12 --seed "$SEED" "${MEMORY_ARGS[@]}" --save-every 50 --log-every 10 --threads "$THREADS" \
-    --val-data "$D/heldout" --val-every 200 --out "$OUT_DIR/$NAME.pt" --log "$OUT_DIR/$NAME.train.log.jsonl" \
-    --no-progress --resume
+recipe_train "$NAME" --data "$D/train_a" --data "$D/train_b" --iters "${ITERS:-4000}" --schedule-iters 4000
 "$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$NAME.train.log.jsonl" models/tiny_700.train.log.jsonl \
     -o "$OUT_DIR/$NAME.curve.png" --overwrite --title "tiny: $NAME (4000-iteration recipe) vs the 700-iteration model shipped before"

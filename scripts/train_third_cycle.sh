@@ -17,18 +17,9 @@
 # interruption: it goes on from the last save (every 50 iterations).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=.venv/bin
-D=out/data
-SEED=${SEED:-0}
-MEMORY=${MEMORY:-1}
-THREADS=${THREADS:-1}
-OUT_DIR=${OUT_DIR:-models}
-SUFFIX=
-MEMORY_ARGS=()
-if [ "$MEMORY" = 0 ]; then SUFFIX+=_nomem; MEMORY_ARGS=(--memory-length 0); fi
-if [ "$SEED" != 0 ]; then SUFFIX+=_s$SEED; fi
-SOURCE=$OUT_DIR/tiny_next$SUFFIX.pt
-NAME=tiny_c3$SUFFIX
+source scripts/next_model_run.sh
+SOURCE=$OUT_DIR/tiny_next$RUN_SUFFIX.pt
+NAME=tiny_c3$RUN_SUFFIX
 iterations() {  # the iteration count a checkpoint holds (0 when there is none yet)
   [ -f "$1" ] || { echo 0; return; }
   "$BIN/python" -c "import sys; from mempose.model.checkpoint import read_checkpoint
@@ -48,10 +39,7 @@ if [ ! -f "$OUT_DIR/$NAME.pt" ]; then
   mv "$OUT_DIR/$NAME.pt.partial" "$OUT_DIR/$NAME.pt"
 fi
 scripts/next_model_data.sh train heldout wide
-OMP_NUM_THREADS=$THREADS "$BIN/mempose-train" --preset tiny --data "$D/train_a" --data "$D/train_b" \
-    --data "$D/train_c" --iters "${ITERS:-6000}" --cycles 2 \
-    --batch 12 --seed "$SEED" "${MEMORY_ARGS[@]}" --save-every 50 --log-every 10 --threads "$THREADS" \
-    --val-data "$D/heldout" --val-every 200 --out "$OUT_DIR/$NAME.pt" --log "$OUT_DIR/$NAME.train.log.jsonl" \
-    --no-progress --resume
+# no --schedule-iters: the saved scheduler goes on into its third cycle
+recipe_train "$NAME" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "${ITERS:-6000}"
 "$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$NAME.train.log.jsonl" models/tiny_700.train.log.jsonl \
     -o "$OUT_DIR/$NAME.curve.png" --overwrite --title "tiny: $NAME (third cycle on 256 instances per class)"
