@@ -11,8 +11,9 @@ prediction left counts as missing. With R_rel = R_gt^T R_pred (the raw rotations
 * tilt = the angle between the predicted and the true up axis (object y);
 * yaw = the signed angle about the true y axis of the predicted x axis, projected on the true
   xz-plane, in (-180, 180];
-* error = the protocol's rotation error: the tilt for a class whose yaw is free (symmetry "y", and
-  the handle rule's class with the handle hidden), the whole geodesic angle otherwise.
+* error = the protocol's rotation error (mempose-eval's ``pose_errors`` under the set's symmetry rules):
+  the tilt where the yaw is free (symmetry "y", and the handle rule's class with the handle hidden),
+  the geodesic angle otherwise.
 
 The yaw columns are left empty where the yaw is free; the handle rule's class (the mug) gets one row
 per handle visibility. Medians and p90 in degrees; "within" = share of objects with |yaw| at most
@@ -30,7 +31,14 @@ import numpy as np
 from mempose.categories import CategorySet, CategorySetError, get_category_set
 from mempose.cli_common import OneLineParser, UsageError, run_cli
 from mempose.eval.cli import load_results
-from mempose.eval.metrics import ResultFormatError, validate_result
+from mempose.eval.metrics import (
+    ResultFormatError,
+    SymmetryRules,
+    pose_errors,
+    pose_symmetry_codes,
+    unit_rotations,
+    validate_result,
+)
 
 YAW_BOUNDS = (10.0, 30.0, 60.0)
 COLUMNS = ("objects", "missing", "error_median", "tilt_median", "tilt_p90", "abs_yaw_median") + tuple(
@@ -38,20 +46,13 @@ COLUMNS = ("objects", "missing", "error_median", "tilt_median", "tilt_p90", "abs
 MAX_TABLE_BYTES = 1 << 20  # a --json table is a few KB
 
 
-def unit_rotations(rts: np.ndarray) -> np.ndarray:
-    """(K, 4, 4) sRT -> (K, 3, 3) R, the uniform scale divided out."""
-    blocks = rts[:, :3, :3]
-    return blocks / np.cbrt(np.linalg.det(blocks))[:, None, None]
-
-
-def tilt_and_yaw_deg(rot_gt: np.ndarray, rot_pred: np.ndarray) -> tuple[float, float, float]:
-    """(tilt, signed yaw, geodesic angle) in degrees of one predicted rotation against the true one."""
+def tilt_and_yaw_deg(rot_gt: np.ndarray, rot_pred: np.ndarray) -> tuple[float, float]:
+    """(tilt, signed yaw) in degrees of one predicted rotation against the true one."""
     rel = rot_gt.T @ rot_pred  # the prediction's axes in the true object frame
     tilt = math.degrees(math.acos(float(np.clip(rel[1, 1], -1.0, 1.0))))
     x_axis = rel[:, 0]
     yaw = math.degrees(math.atan2(-float(x_axis[2]), float(x_axis[0])))  # +x toward -z is a positive turn about y
-    geodesic = math.degrees(math.acos(float(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))))
-    return tilt, yaw, geodesic
+    return tilt, yaw
 
 
 def row_key(name: str, handle_rule: bool, handle_visible: bool) -> str:
@@ -63,6 +64,7 @@ def row_key(name: str, handle_rule: bool, handle_visible: bool) -> str:
 def collect(results: list[dict], categories: CategorySet) -> dict[str, dict]:
     """Per row: lists of tilt, yaw, error and the missing count."""
     by_id = {c.class_id: c for c in categories.categories}
+    rules = SymmetryRules.from_category_set(categories)
     rows: dict[str, dict] = {}
     for result in results:
         fields = validate_result(result)
@@ -85,10 +87,13 @@ def collect(results: list[dict], categories: CategorySet) -> dict[str, dict]:
             distance = np.linalg.norm(pred_t[candidates] - fields["gt_RTs"][k, :3, 3], axis=1)
             j = int(candidates[int(np.argmin(distance))])
             taken[j] = True
-            tilt, yaw, geodesic = tilt_and_yaw_deg(gt_rot[k], pred_rot[j])
+            tilt, yaw = tilt_and_yaw_deg(gt_rot[k], pred_rot[j])
+            code = pose_symmetry_codes(category.name, np.array([int(visible)]), rules)
+            # the evaluator's rule, its cosine clipped (a median needs no NaN from rounding)
+            error = pose_errors(fields["pred_RTs"][j], fields["gt_RTs"][k], code, clip_y_symmetric=True)[0, 0, 0]
             row["tilt"].append(tilt)
             row["yaw"].append(yaw)
-            row["error"].append(tilt if yaw_free else geodesic)
+            row["error"].append(float(error))
     return rows
 
 

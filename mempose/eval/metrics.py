@@ -285,7 +285,7 @@ def pose_symmetry_codes(class_name: str, handle_visibility: np.ndarray,
 # ----------------------------------------------------------------------------------------------
 
 
-def _rotations(rts: np.ndarray) -> np.ndarray:
+def unit_rotations(rts: np.ndarray) -> np.ndarray:
     """(K, 4, 4) -> (K, 3, 3) ``sR / cbrt(det(sR))`` (assumes a uniform positive scale)."""
     blocks = rts[:, :3, :3]
     return blocks / np.cbrt(np.linalg.det(blocks))[:, None, None]
@@ -324,7 +324,7 @@ def pose_errors(pred_rts: np.ndarray, gt_rts: np.ndarray, gt_symmetry: np.ndarra
     errors = np.zeros((num_pred, num_gt, 2))
     if num_pred == 0 or num_gt == 0:
         return errors
-    rot_pred, rot_gt = _rotations(pred_rts), _rotations(gt_rts)
+    rot_pred, rot_gt = unit_rotations(pred_rts), unit_rotations(gt_rts)
     with np.errstate(invalid="ignore", divide="ignore"):
         cos_full = _geodesic_cos(rot_pred, rot_gt)
         theta = np.arccos(np.clip(cos_full, -1.0, 1.0))
