@@ -621,6 +621,45 @@ def test_two_predictions_greedy_score_order_and_ap_by_hand():
     assert camera["5deg2cm"] == pytest.approx(100.0, abs=1e-4)
 
 
+def one_camera_frame(rotation_error_deg: float, score: float) -> dict:
+    gt_rt = make_rt()
+    return image([("camera", gt_rt, CUBE)], [("camera", make_rt(rot_y(rotation_error_deg)), CUBE, score)])
+
+
+def test_tied_scores_the_ap_follows_the_order_and_the_recall_does_not():
+    # Four frames of one camera each: two poses exact, two 20 degrees off. Score 1 everywhere, as from
+    # ground-truth masks: the ranked list is the sort's order of the ties, here the frames reversed.
+    hits_first = [one_camera_frame(0, 1.0)] * 2 + [one_camera_frame(20, 1.0)] * 2
+    aps, recalls = [], []
+    for results in (hits_first, hits_first[::-1]):
+        out = evaluate(results)
+        assert out["tied_score_classes"] == ["camera"]
+        aps.append(out["table"]["per_class"]["camera"]["10deg5cm"])
+        recalls.append(out["recall_table"]["per_class"]["camera"]["10deg5cm"])
+        assert out["pose_recall"][CLASS_ID["camera"], 1, 1] == pytest.approx(0.5)  # (10 deg, 5 cm) cell
+        assert out["recall_table"]["mean"]["10deg5cm"] == pytest.approx(50.0 / 6)  # absent classes count 0
+        assert set(out["recall_table"]["mean"]) == {"5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm"}
+    # Misses ranked first: precision 1/3, 1/2 at recall 1/4, 1/2 -> AP 1/4; hits first: AP 1/2.
+    assert sorted(aps) == [pytest.approx(25.0, abs=1e-4), pytest.approx(50.0, abs=1e-4)]
+    assert recalls == [pytest.approx(50.0)] * 2
+    # Scores that rank the frames: no tie; the recall is the same, the AP follows the scores.
+    ranked = [one_camera_frame(0, 0.9), one_camera_frame(0, 0.8), one_camera_frame(20, 0.7),
+              one_camera_frame(20, 0.6)]
+    out = evaluate(ranked)
+    assert out["tied_score_classes"] == []
+    assert out["table"]["per_class"]["camera"]["10deg5cm"] == pytest.approx(50.0, abs=1e-4)
+    assert out["recall_table"]["per_class"]["camera"]["10deg5cm"] == pytest.approx(50.0)
+    # Predictions but no GT: 0 like the pose AP (nothing passes the IoU-0.1 pre-match), NaN like the AP
+    # where every prediction is pose-evaluated; a single prediction is no tie.
+    no_gt = [image([], [("camera", make_rt(), CUBE, 1.0)])]
+    out = evaluate(no_gt)
+    assert out["recall_table"]["per_class"]["camera"]["10deg5cm"] == 0.0 == out["table"]["per_class"]["camera"]["10deg5cm"]
+    out = evaluate(no_gt, use_matches_for_pose=False)
+    assert math.isnan(out["recall_table"]["per_class"]["camera"]["10deg5cm"])
+    assert math.isnan(out["table"]["per_class"]["camera"]["10deg5cm"])
+    assert out["tied_score_classes"] == []
+
+
 def test_mug_with_invisible_handle_is_symmetric_end_to_end():
     gt_rt = make_rt(rot_x(10), (0.0, 0.05, 0.7), scale=0.15)
     scales = np.array([0.8, 0.5, 0.6])
@@ -760,7 +799,12 @@ def test_cli_directory_json_and_table(tmp_path, capsys):
     lines = [line for line in printed.splitlines() if line.startswith("| ")]
     assert [line.split("|")[1].strip() for line in lines[1:]] == ["mean", *CLASSES]
     data = json.loads(out_json.read_text())
-    assert set(data) == {"mean", "per_class"} and list(data["per_class"]) == list(CLASSES)
+    assert set(data) == {"mean", "per_class", "pose_recall", "tied_score_classes"}
+    assert list(data["per_class"]) == list(CLASSES) == list(data["pose_recall"]["per_class"])
+    assert data["tied_score_classes"] == expected["tied_score_classes"]
+    for name in CLASSES:
+        want, got = expected["recall_table"]["per_class"][name]["10deg5cm"], data["pose_recall"]["per_class"][name]
+        assert (got["10deg5cm"] is None) if math.isnan(want) else got["10deg5cm"] == pytest.approx(want)
     for row in [data["mean"], *data["per_class"].values()]:
         assert set(row) == set(COLUMNS)
     for column in COLUMNS:
@@ -769,6 +813,23 @@ def test_cli_directory_json_and_table(tmp_path, capsys):
     mean_cells = lines[1].split("|")[2:-1]
     iou25 = expected["table"]["mean"]["IoU25"]
     assert mean_cells[0].strip() == ("NaN" if math.isnan(iou25) else f"{iou25:.1f}")
+
+
+def test_cli_prints_the_recall_table_only_when_scores_tie(tmp_path, capsys):
+    tied = tmp_path / "tied.pkl"
+    write_pickle(tied, [one_camera_frame(0, 1.0), one_camera_frame(0, 1.0), one_camera_frame(20, 1.0)])
+    assert cli.main([str(tied)]) == 0
+    printed = capsys.readouterr().out
+    assert "every prediction of camera has the same score" in printed
+    recall_rows = printed.split("has the same score")[1].splitlines()
+    assert "| class | 5°2cm | 5°5cm | 10°2cm | 10°5cm |" in recall_rows
+    assert "| camera | 66.7 | 66.7 | 66.7 | 66.7 |" in recall_rows
+    assert cli.main([str(tied), "--quiet"]) == 0
+    assert "same score" not in capsys.readouterr().out
+    ranked = tmp_path / "ranked.pkl"
+    write_pickle(ranked, [one_camera_frame(0, 0.9), one_camera_frame(20, 0.5)])
+    assert cli.main([str(ranked)]) == 0
+    assert "same score" not in capsys.readouterr().out
 
 
 def test_cli_json_percent_and_null_for_nan(tmp_path):

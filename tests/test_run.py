@@ -79,7 +79,7 @@ def test_nocs_layout_run_matches_torch_and_writes_every_output(model_dir, tiny_c
     assert {"gt_RTs", "gt_scales", "pred_RTs", "pred_scales", "pred_class_ids", "pred_scores"} <= set(first)
     assert eval_main([str(out / "results"), "--json", str(tmp_path / "metrics.json")]) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert set(metrics) == {"mean", "per_class"}
+    assert set(metrics) == {"mean", "per_class", "pose_recall", "tied_score_classes"}
     vis = sorted((out / "vis").glob("*.png"))
     assert len(vis) == 4 and cv2.imread(str(vis[0])).shape == (480, 640, 3)
     summary = json.loads((out / "summary.json").read_text())

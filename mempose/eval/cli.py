@@ -13,9 +13,12 @@ IoU50, 5°2cm, 5°5cm, 10°2cm, 10°5cm; the corrected IoU unless ``--iou`` says
 those of the protocol's category set. ``--json OUT`` writes
 ``{"mean": {...}, "per_class": {"bottle": {...}, ...}}`` with the table's keys (``IoU25 ...
 10deg5cm``) in percent (NaN as null; under any protocol but nocs ``"protocol": NAME`` and
-``"category_set": "NAME vN"`` come first),
-atomically; an existing OUT is replaced only with
-``--overwrite``. ``--quiet`` prints the table alone; a bar over the pickles is drawn only when stderr
+``"category_set": "NAME vN"`` come first), then ``"pose_recall"`` (the same layout, the pose columns:
+the share of the pose-evaluated GT objects within each threshold, which does not depend on the scores)
+and ``"tied_score_classes"``, atomically; an existing OUT is replaced only with
+``--overwrite``. When all predictions of a class have one score (ground-truth masks), its pose APs
+depend on how the sort orders ties, so the recall table is printed below the AP table.
+``--quiet`` prints the table alone; a bar over the pickles is drawn only when stderr
 is a terminal.
 
 Pickles are loaded with :func:`mempose.safe_pickle.load_data_pickle`: one that names anything but
@@ -128,10 +131,10 @@ def _cell(value: float) -> str:
     return "NaN" if math.isnan(value) else f"{value:.1f}"
 
 
-def format_table(evaluation: dict) -> str:
-    """Markdown table of :func:`~mempose.eval.metrics.evaluate`'s ``table`` (percent, 1 decimal), with
-    the table's own columns in order."""
-    table = evaluation["table"]
+def format_table(evaluation: dict, key: str = "table") -> str:
+    """Markdown table of :func:`~mempose.eval.metrics.evaluate`'s ``table`` (or another table of it,
+    e.g. ``recall_table``; percent, 1 decimal), with the table's own columns in order."""
+    table = evaluation[key]
     names = list(table["mean"])
     lines = [
         "| class | " + " | ".join(_HEADERS.get(n, n) for n in names) + " |",
@@ -223,12 +226,22 @@ def _main(argv: list[str] | None) -> int:
             f"{evaluation['num_pred_instances']} predictions; 3D IoU: {iou_label}; AP in %\n"
         )
     print(format_table(evaluation))
+    tied = evaluation["tied_score_classes"]
+    if tied and not args.quiet:
+        # e.g. ground-truth masks (every score 1): the AP then rewards an arbitrary order
+        print(f"\nevery prediction of {', '.join(tied)} has the same score, so their pose APs depend on the "
+              "order in which the sort leaves ties; the recall (% of the pose-evaluated GT objects within "
+              "each threshold) does not:\n")
+        print(format_table(evaluation, "recall_table"))
     if args.json_out is not None:
         out = Path(args.json_out)
         head = None if protocol.name == "nocs" else {"protocol": protocol.name,
                                                       "category_set": protocol.category_set.label}
         try:
-            text = json.dumps(table_to_json(evaluation["table"], head), indent=2, allow_nan=False) + "\n"
+            data = {**table_to_json(evaluation["table"], head),
+                    "pose_recall": table_to_json(evaluation["recall_table"]),
+                    "tied_score_classes": evaluation["tied_score_classes"]}
+            text = json.dumps(data, indent=2, allow_nan=False) + "\n"
             atomic_write_bytes(out, text.encode())
         except OSError as exc:
             raise UsageError(f"error: cannot write {out}: {exc}") from None

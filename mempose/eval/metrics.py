@@ -470,6 +470,38 @@ def average_precision(pred_matched: np.ndarray, pred_scores: np.ndarray, num_gt:
 # ----------------------------------------------------------------------------------------------
 
 
+def _pose_recall(
+    pose_matched: list[list[np.ndarray]],
+    pose_scores: list[list[np.ndarray]],
+    pose_num_gt: np.ndarray,
+    class_ids: Sequence[int],
+    all_classes: bool,
+    cells: tuple[int, int],
+) -> tuple[np.ndarray, list[int]]:
+    """Per class and (degree, cm) cell: matched predictions / GTs of the pose evaluation, the final
+    recall of the AP's ranked list and so independent of the scores; and the classes whose ranked
+    list (two predictions or more) has one score only. The AP of such a class depends on how the
+    ties are broken, which the reference leaves to the sort (ground-truth masks give every object
+    score 1; with a fraction r of the objects within a cell, a random tie order gives about r**2).
+    Row -1 is the mean like the AP's; a class with predictions but no GT gets NaN, one with neither 0.
+    """
+    recall = np.zeros((len(pose_matched) + 1,) + cells)
+    tied = []
+    for class_id in class_ids:
+        if not pose_matched[class_id]:
+            continue
+        matched = np.concatenate(pose_matched[class_id], axis=-1)
+        scores = np.concatenate(pose_scores[class_id])
+        if pose_num_gt[class_id] > 0:
+            recall[class_id] = matched.sum(axis=-1) / pose_num_gt[class_id]
+        elif scores.size:
+            recall[class_id] = np.nan
+        if scores.size > 1 and np.all(scores == scores[0]):
+            tied.append(class_id)
+    recall[-1] = np.mean(recall[1:-1] if all_classes else recall[list(class_ids)], axis=0)
+    return recall, tied
+
+
 def _index_of(values: Sequence[float], wanted: float, what: str) -> int:
     # Exact lookup, like the reference's list.index: 0.25 must be in the list as 0.25.
     for index, value in enumerate(values):
@@ -577,7 +609,12 @@ def evaluate(
         rows of other classes stay 0);
         ``iou_thresholds``, ``degree_thresholds``, ``shift_thresholds`` (lists, the last two with
         360 / 100 appended); ``synset_names``; ``iou`` (the variant);
-        ``table`` (:func:`summary_table`, percent); ``num_images`` (evaluated),
+        ``table`` (:func:`summary_table`, percent); ``pose_recall`` (C + 1, D + 1, S + 1) fractions of
+        the pose-evaluated GTs that a prediction puts within each cell (the ranked list's final recall:
+        an upper bound of the AP that does not depend on the scores); ``recall_table`` (its pose
+        columns, percent); ``tied_score_classes`` (names of the classes whose two or more pose-ranked
+        predictions all have one score, e.g. from ground-truth masks: their APs depend on the order
+        the sort gives ties, and the recall says more); ``num_images`` (evaluated),
         ``num_empty_images`` (skipped: no GT and no prediction), ``num_gt_instances``,
         ``num_pred_instances``, ``gt_per_class`` / ``pred_per_class`` ({name: count}).
 
@@ -691,6 +728,9 @@ def evaluate(
     else:
         iou_aps[-1] = np.mean(iou_aps[class_ids], axis=0)
         pose_aps[-1] = np.mean(pose_aps[class_ids], axis=0)
+    pose_recall, tied = _pose_recall(pose_matched, pose_scores, pose_num_gt, class_ids, classes is None,
+                                      (len(degree_list), len(shift_list)))
+    pose_columns = [column for column in columns if column[1] == "pose"]
 
     return {
         "iou_aps": iou_aps,
@@ -702,6 +742,10 @@ def evaluate(
         "iou": iou,
         "table": summary_table(iou_aps, pose_aps, synset_names, iou_thresholds, degree_list, shift_list,
                                columns, class_ids),
+        "pose_recall": pose_recall,
+        "recall_table": summary_table(iou_aps, pose_recall, synset_names, iou_thresholds, degree_list,
+                                      shift_list, pose_columns, class_ids),
+        "tied_score_classes": [synset_names[c] for c in tied],
         "num_images": num_images,
         "num_empty_images": num_empty,
         "num_gt_instances": int(iou_num_gt.sum()),
