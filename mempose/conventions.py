@@ -110,6 +110,11 @@ Backend = Literal["onnxruntime", "openvino"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 Precision = Literal["fp32", "int8", "bf16"]
 PRECISIONS: tuple[str, ...] = get_args(Precision)
+# How R and t come out of the pose head (mempose.runtime.pose_solver): "regression" = its regressed R
+# and t (the paper's); "umeyama" = the similarity fit of its keypoint NOCS to the keypoints.
+PoseSolver = Literal["regression", "umeyama"]
+POSE_SOLVERS: tuple[str, ...] = get_args(PoseSolver)
+DEFAULT_POSE_SOLVER: PoseSolver = "regression"
 
 
 # -------------------------------------------------------------------------------------- intrinsics

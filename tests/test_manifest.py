@@ -254,6 +254,8 @@ TAMPERINGS = [
                                                  "accuracy": None, "passed": None}),
      r'int8\.graphs\["encoder"\] must be a plain file name inside the model directory'),
     ("int8-a-string", setter("int8", "yes"), r"int8 must be an object"),
+    ("pose-solver-unknown", setter("pose_solver", "ransac"), r"pose_solver must be one of \['regression', 'umeyama'\]"),
+    ("pose-solver-a-number", setter("pose_solver", 1), r"pose_solver must be a non-empty string"),
 ]
 
 
@@ -279,6 +281,17 @@ def test_the_exported_manifest_loads_and_each_tampering_starts_from_it(model_dir
         tampered = copy.deepcopy(data)
         tamper(tampered)
         assert json.dumps(tampered, sort_keys=True) != json.dumps(data, sort_keys=True), name
+
+
+def test_the_pose_solver_is_the_manifests_and_regression_without_one(model_dir):
+    assert load_manifest(model_dir).pose_solver == "regression"
+    data = read(model_dir)
+    data["pose_solver"] = "umeyama"
+    rewrite(model_dir, data)
+    assert load_manifest(model_dir).pose_solver == "umeyama"
+    del data["pose_solver"]  # an export from before the field
+    rewrite(model_dir, data)
+    assert load_manifest(model_dir).pose_solver == "regression"
 
 
 JUNK_VALUES = (None, True, -1, 0, 2.5, 10**400, math.nan, -math.inf, "", "x", [], [1], {}, {"a": 1})

@@ -245,3 +245,47 @@ def test_a_predictor_around_an_open_session_gives_the_same_poses(predictor, fram
     assert a and all(np.array_equal(p.T, q.T) for p, q in zip(a, b, strict=True))
     with pytest.raises(ValueError, match="max_depth"):
         PredictorClass.from_session(predictor.session, max_depth=-1.0)
+
+
+def test_the_umeyama_solver_fits_the_heads_keypoint_nocs_and_keeps_its_size(predictor, tiny_model_dir, frame,
+                                                                           tmp_path):
+    from mempose.geometry.umeyama import umeyama_similarity
+
+    assert predictor.pose_solver == "regression"  # the export's default, the paper's
+    fitted = Predictor(tiny_model_dir, threads=1, pose_solver="umeyama")
+    batches = []  # the graphs' outputs of the call, kept as they pass (the session itself runs)
+    run_graphs = fitted.session.predict
+    fitted.session.predict = lambda *args, **kwargs: batches.append(run_graphs(*args, **kwargs)) or batches[-1]
+    items = instances_of(frame)
+    poses = fitted.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
+    regressed = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
+    (batch,) = batches
+    _, rotation, translation = umeyama_similarity(batch.kpt_nocs, batch.keypoints)
+    assert len(poses) == len(items) > 0
+    for k, (pose, plain) in enumerate(zip(poses, regressed)):
+        assert pose.ok and plain.ok, (pose.error, plain.error)
+        np.testing.assert_array_equal(pose.R, rotation[k])
+        np.testing.assert_array_equal(pose.t, translation[k])
+        np.testing.assert_array_equal(plain.R, batch.rotation[k])  # the same graphs' outputs, regressed
+        np.testing.assert_allclose(pose.R @ pose.R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(pose.R) == pytest.approx(1.0)
+        np.testing.assert_array_equal(pose.size, plain.size)
+        np.testing.assert_allclose(pose.sRT[:3, :3], pose.R * np.linalg.norm(pose.size))
+        assert not np.allclose(pose.R, plain.R, atol=1e-3)
+    # the manifest's solver is the default; an argument overrides it
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model_dir, model)
+    data = json.loads((model / MANIFEST_NAME).read_text())
+    data["pose_solver"] = "umeyama"
+    data["files"] = list(data["files"])
+    write_manifest(model, data)
+    from_manifest = Predictor(model, threads=1)
+    assert from_manifest.pose_solver == "umeyama"
+    again = from_manifest.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
+    assert all(np.array_equal(a.T, b.T) for a, b in zip(again, poses))
+    assert Predictor(model, threads=1, pose_solver="regression").pose_solver == "regression"
+
+
+def test_an_unknown_pose_solver_is_refused_before_the_model_is_read(tmp_path):
+    with pytest.raises(ValueError, match="pose solver must be one of regression, umeyama, got 'ransac'"):
+        Predictor(tmp_path / "no_model_here", pose_solver="ransac")

@@ -84,6 +84,7 @@ def test_nocs_layout_run_matches_torch_and_writes_every_output(model_dir, tiny_c
     assert len(vis) == 4 and cv2.imread(str(vis[0])).shape == (480, 640, 3)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["frames_failed"] == 0 and summary["fps"] > 0
+    assert summary["pose_solver"] == "regression"  # the manifest's, as exported by default
 
 
 def make_simple_layout(nocs_root: Path, target: Path, stem: str) -> None:

@@ -181,6 +181,7 @@ USAGE_CASES = {
     "threads negative": lambda ctx: (["--threads", "-3"], "a thread count must be a whole number of at least 1"),
     "max-batch zero": lambda ctx: (["--max-batch", "0"], "--max-batch must be at least 1"),
     "max-pixels zero": lambda ctx: (["--max-pixels", "0"], "--max-pixels must be at least 1"),
+    "pose solver unknown": lambda ctx: (["--pose-solver", "ransac"], "invalid choice: 'ransac'"),
     "overwrite and resume": lambda ctx: (["--overwrite", "--resume"], "not allowed with argument"),
     "unknown option": lambda ctx: (["--frobnicate"], "unrecognized arguments"),
     "simple layout on a NOCS folder": lambda ctx: (["--layout", "simple"], "missing colour folder"),

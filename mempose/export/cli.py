@@ -1,5 +1,8 @@
 """``mempose-export ckpt.pt [-o DIR] [--overwrite] [--opset N] [--no-verify]``
-``[--int8 [--int8-force] [--int8-objects K]] [--quiet]``.
+``[--int8 [--int8-force] [--int8-objects K]] [--pose-solver regression|umeyama] [--quiet]``.
+
+``--pose-solver`` is recorded in the manifest: how the runtime turns the pose head's outputs into
+poses (:mod:`mempose.runtime.pose_solver`; default: the paper's regression).
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
 says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),
@@ -13,6 +16,7 @@ import argparse
 import sys
 
 from mempose.cli_common import OneLineParser, UsageError, add_output_flags, add_version, positive_int, run_cli
+from mempose.conventions import DEFAULT_POSE_SOLVER, POSE_SOLVERS
 from mempose.eval.parity import DEFAULT_TEST_OBJECTS
 from mempose.export.exporter import DEFAULT_OPSET
 from mempose.model.checkpoint import CheckpointError
@@ -42,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="keep the int8 graphs even when they fail the accuracy check (implies --int8)")
     parser.add_argument("--int8-objects", type=positive_int, default=DEFAULT_TEST_OBJECTS,
                         help="rendered objects in the int8 accuracy check")
+    parser.add_argument("--pose-solver", choices=POSE_SOLVERS, default=DEFAULT_POSE_SOLVER,
+                        help="how the runtime gets R and t from the pose head, recorded in the manifest: "
+                             "regression = the head's regressed pose (the paper's); umeyama = the similarity fit "
+                             "of the head's keypoint NOCS to the keypoints, size regressed (default: regression)")
     add_output_flags(parser, progress=False)  # no bar; --quiet silences the per-file log lines
     add_version(parser)
     return parser
@@ -64,7 +72,8 @@ def _main(argv: list[str] | None) -> int:
     try:
         report = export_model(args.checkpoint, args.out, opset=args.opset, verify=not args.no_verify,
                               verify_frames=args.verify_frames, int8=args.int8, int8_force=args.int8_force,
-                              int8_objects=args.int8_objects, overwrite=args.overwrite, log=log)
+                              int8_objects=args.int8_objects, overwrite=args.overwrite, log=log,
+                              pose_solver=args.pose_solver)
     except (CheckpointError, OutputDirRefused) as exc:
         raise UsageError(str(exc)) from None
     except ExportError as exc:

@@ -30,6 +30,7 @@ import onnx
 import torch
 
 import mempose
+from mempose.conventions import DEFAULT_POSE_SOLVER
 from mempose.eval.parity import DEFAULT_TEST_OBJECTS
 from mempose.export.errors import ExportError, OutputDirRefused
 from mempose.export.graphs import graph_specs, random_valid_inputs
@@ -56,6 +57,7 @@ from mempose.runtime.manifest import (
     memory_section,
     write_manifest,
 )
+from mempose.runtime.pose_solver import check_pose_solver
 
 # the export's API (random_valid_inputs lives in graphs; benchmarks/params.py takes it from here)
 __all__ = ["DEFAULT_OPSET", "ExportError", "ExportReport", "OutputDirRefused", "default_out_dir", "export_bank",
@@ -95,7 +97,7 @@ def export_bank(model: MemPose, path: Path) -> MemoryBank:
 
 
 def model_manifest(model: MemPose, files: dict[str, str], checkpoint: Path, opset: int,
-                   image_features: str | None = None) -> dict:
+                   image_features: str | None = None, pose_solver: str = DEFAULT_POSE_SOLVER) -> dict:
     """The staged manifest of ``model`` exported to ``files`` (graph name -> file name):
     :func:`~mempose.runtime.manifest.build_manifest` of the model's plain values."""
     cfg = model.config
@@ -111,6 +113,7 @@ def model_manifest(model: MemPose, files: dict[str, str], checkpoint: Path, opse
         opset=opset,
         versions={"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
         image_features=image_features,
+        pose_solver=pose_solver,
     )
 
 
@@ -185,6 +188,7 @@ def export_model(
     int8_force: bool = False,
     int8_objects: int = DEFAULT_TEST_OBJECTS,
     overwrite: bool = False,
+    pose_solver: str = DEFAULT_POSE_SOLVER,
 ) -> ExportReport:
     """Export ``checkpoint`` to ``out_dir`` (default :func:`default_out_dir`) and verify it.
 
@@ -195,7 +199,10 @@ def export_model(
     With ``int8`` (or ``int8_force``) int8 graphs are added and checked against fp32 on
     ``int8_objects`` rendered objects (:mod:`mempose.export.quantize`); when they fail the check the
     fp32 directory is written without them and :class:`ExportError` is raised, unless ``int8_force``.
+    ``pose_solver`` (:mod:`mempose.runtime.pose_solver`) is recorded in the manifest: how the runtime
+    turns the pose head's outputs into poses (the verification compares the graphs' outputs).
     """
+    check_pose_solver(pose_solver)  # a usage error, before anything is read
     start = time.perf_counter()
     checkpoint = Path(checkpoint)
     requested = Path(out_dir) if out_dir is not None else default_out_dir(checkpoint)
@@ -215,7 +222,8 @@ def export_model(
             if model.memory is not None:
                 export_bank(model, staged / BANK_NAME)
             data = model_manifest(model, files, checkpoint, opset,
-                                  image_features=image_feature_tensor(staged / files["encoder"]))
+                                  image_features=image_feature_tensor(staged / files["encoder"]),
+                                  pose_solver=pose_solver)
             write_manifest(staged, data)
             diffs: dict[str, float] = {}
             verified = None

@@ -7,6 +7,7 @@
                 [--overwrite | --resume] [--threads N] [--strict] [--no-prefetch]
                 [--backend onnxruntime|openvino] [--precision fp32|int8|bf16] [--seed S]
                 [--max-batch N] [--max-pixels N] [--allow-unverified]
+                [--pose-solver regression|umeyama]
 
 This module is the command line: it checks every input that can be checked before the model loads
 (usage errors: exit 2, one line), builds a :class:`~mempose.runtime.predictor.Predictor` with the
@@ -46,7 +47,7 @@ from mempose.cli_common import (
     threads_arg,
     usage_error,
 )
-from mempose.conventions import DEFAULT_DEPTH_SCALE, DEFAULT_MAX_DEPTH
+from mempose.conventions import DEFAULT_DEPTH_SCALE, DEFAULT_MAX_DEPTH, POSE_SOLVERS
 from mempose.data.frames import MAX_IMAGE_PIXELS, FrameError, read_camera_file
 from mempose.data.preprocess import Intrinsics
 from mempose.runtime.manifest import MANIFEST_NAME, ManifestError, sha256_of
@@ -212,6 +213,7 @@ def run_settings(args: argparse.Namespace, source: FrameSource) -> dict[str, Any
         "memory_mode": "update" if args.update_memory else "frozen",
         "precision": args.precision,
         "backend": args.backend,
+        "pose_solver": args.pose_solver,  # None: the manifest's (its hash is above)
         "vis": bool(args.vis),
         "max_pixels": args.max_pixels,
     }
@@ -257,6 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="int8: the model's int8 graphs (mempose-export --int8) where it has them; "
                              "bf16: the image backbone in bfloat16 (--backend openvino, a CPU with AMX or "
                              "AVX512-BF16); choices: %(choices)s")
+    parser.add_argument("--pose-solver", choices=POSE_SOLVERS, default=None,
+                        help="how R and t come out of the pose head: regression (the paper's) or umeyama (the "
+                             "similarity fit of its keypoint NOCS to the keypoints); default: the model "
+                             "manifest's (mempose-export --pose-solver)")
     parser.add_argument("--strict", action="store_true", help="stop at the first failed frame")
     parser.add_argument("--no-prefetch", action="store_true",
                         help="read each frame only once the previous one is done (default: the next frame's "
@@ -364,7 +370,7 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
         predictor = Predictor(args.model, memory=settings["memory_mode"], threads=args.threads, seed=args.seed,
                               backend=args.backend, precision=args.precision, max_batch=args.max_batch,
                               memory_bank=args.memory, max_depth=args.max_depth,
-                              allow_unverified=args.allow_unverified)
+                              allow_unverified=args.allow_unverified, pose_solver=args.pose_solver)
     except (ManifestError, ImportError) as exc:  # ImportError: --backend openvino not installed
         raise UsageError(str(exc)) from None
     except ValueError as exc:  # e.g. --memory with a model that has no memory
@@ -439,7 +445,8 @@ def run(argv: list[str] | None, state: RunState, signals: StopSignals) -> int:
             print(f"{PROG}: {save_memory_error}", file=sys.stderr)
     summary = runner.summary(time.perf_counter() - start)
     summary.update(interrupted=interrupted is not None, model=str(args.model), memory_mode=session.memory_mode,
-                   precision=session.precision, verification=verification_status(predictor),
+                   precision=session.precision, pose_solver=predictor.pose_solver,
+                   verification=verification_status(predictor),
                    allow_unverified=bool(args.allow_unverified), max_batch=args.max_batch,
                    max_depth=predictor.max_depth, memory=args.memory,
                    resumed_after_lines=first, saved_memory=None if save_memory_error else args.save_memory,

@@ -9,7 +9,9 @@ size of every file and the verification result. The category set is the config's
 (:mod:`mempose.categories`; a manifest without one, as every export before category sets, is the
 ``nocs`` set), checked like the rest: a valid set whose names are ``categories``. The optional ``int8``
 section (``mempose-export --int8``) names int8 variants of some graphs (``encoder.int8.onnx``), hashed
-in ``files`` like every other file.
+in ``files`` like every other file. The optional ``pose_solver`` (``mempose-export --pose-solver``,
+:mod:`mempose.runtime.pose_solver`) says how poses come out of the pose head; without it, the paper's
+``regression``.
 
 :func:`load_manifest` checks all of it before anything is run, so a directory that does not match its
 manifest fails with the file and the reason instead of producing wrong poses:
@@ -54,8 +56,10 @@ from mempose.categories import CategorySet, CategorySetError, category_set_of_co
 from mempose.conventions import (
     DEFAULT_MAX_DEPTH,
     DEFAULT_MIN_VALID_POINTS,
+    DEFAULT_POSE_SOLVER,
     MEMORY_MODES,
     MEMORY_STRATEGIES,
+    POSE_SOLVERS,
     RGB_MEAN,
     RGB_STD,
 )
@@ -337,7 +341,9 @@ MANIFEST_SCHEMA: Check = record(
     },
     optional={"int8": record({"graphs": mapping(file_name(), keys=text(GRAPH_NAMES), nonempty=True),
                               "options": mapping(anything()), "accuracy": nullable(mapping(anything())),
-                              "passed": nullable(boolean())})},
+                              "passed": nullable(boolean())}),
+              # mempose.runtime.pose_solver; absent (exports before it): the paper's regression
+              "pose_solver": text(POSE_SOLVERS)},
     extra=True,
 )
 
@@ -488,6 +494,12 @@ class Manifest:
         """The optional ``int8`` section (``mempose-export --int8``): graph name -> file, options, accuracy."""
         return self.data.get("int8")
 
+    @property
+    def pose_solver(self) -> str:
+        """How poses come out of the pose head (:mod:`mempose.runtime.pose_solver`; ``mempose-export
+        --pose-solver``); a manifest without the field: the paper's ``regression``."""
+        return self.data.get("pose_solver", DEFAULT_POSE_SOLVER)
+
     def graph(self, name: str) -> GraphSpec:
         return GraphSpec.from_dict(self.data["graphs"][name])
 
@@ -536,7 +548,7 @@ def memory_section(dim: int, length: int = 0, strategy: str | None = None, gumbe
 
 def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], memory: dict[str, Any],
                    source_checkpoint: str, opset: int, versions: Mapping[str, str],
-                   image_features: str | None = None) -> dict[str, Any]:
+                   image_features: str | None = None, pose_solver: str = DEFAULT_POSE_SOLVER) -> dict[str, Any]:
     """The manifest of a staged export: ``status`` staging, no verification yet, ``files`` the list of
     the graphs' files and the bank (:func:`write_manifest` hashes them).
 
@@ -549,6 +561,7 @@ def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], m
         versions: package name -> version of what exported it.
         image_features: the tensor where the encoder's image backbone ends (None: not found), for
             backends that run the backbone in another precision.
+        pose_solver: :data:`~mempose.conventions.POSE_SOLVERS` (:mod:`mempose.runtime.pose_solver`).
     """
     return {
         "format": MANIFEST_FORMAT,
@@ -566,6 +579,7 @@ def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], m
         "versions": dict(versions),
         "files": [*(graphs[name].file for name in GRAPH_NAMES), *([memory["file"]] if memory["enabled"] else [])],
         "verification": None,
+        "pose_solver": pose_solver,
     }
 
 

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mempose.conventions import Backend, Intrinsics, MemoryMode, Precision
+from mempose.conventions import Backend, Intrinsics, MemoryMode, PoseSolver, Precision
 from mempose.data.preprocess import (
     InstanceError,
     depth_to_metres,
@@ -45,9 +45,13 @@ from mempose.data.preprocess import (
 )
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
+from mempose.runtime.pose_solver import check_pose_solver, solve_poses
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
 
 __all__ = ["InstanceMask", "ObjectPose", "Predictor", "pose_matrices"]
+
+# What a non-finite pose can also come from, per solver (the regression's R, t, size are the graph's own).
+_SOLVER_NOTE = {"umeyama": "; the umeyama solver: the keypoint NOCS are non-finite or all coincide"}
 
 # Per-call stages, in order (``sampling`` is the FPS index chain; ``fps`` stays free for frames/s).
 STAGES = ("preprocess", "sampling", "encoder", "memory_update", "memory_read", "pose_head", "postprocess")
@@ -122,6 +126,8 @@ class Predictor:
         seed: seeds the sampling generator and the memory update's noise.
         max_depth: the hole filling's depth limit in metres (default: the manifest's, AG-Pose's 3 m).
         allow_unverified: run a model directory whose export was not verified against torch.
+        pose_solver: how R and t come out of the pose head (:mod:`mempose.runtime.pose_solver`:
+            ``regression`` or ``umeyama``); None: the manifest's (``mempose-export --pose-solver``).
     """
 
     def __init__(
@@ -136,26 +142,33 @@ class Predictor:
         seed: int = 0,
         max_depth: float | None = None,
         allow_unverified: bool = False,
+        pose_solver: PoseSolver | None = None,
     ) -> None:
         _check_max_depth(max_depth)
+        if pose_solver is not None:
+            check_pose_solver(pose_solver)
         session = PoseSession(model_dir, memory_mode=memory, threads=threads, seed=seed, backend=backend,
                               precision=precision, max_batch=max_batch, allow_unverified=allow_unverified)
-        self._attach(session, memory_bank, seed, max_depth)
+        self._attach(session, memory_bank, seed, max_depth, pose_solver)
 
     @classmethod
-    def from_session(cls, session: PoseSession, seed: int = 0, max_depth: float | None = None) -> Predictor:
+    def from_session(cls, session: PoseSession, seed: int = 0, max_depth: float | None = None,
+                     pose_solver: PoseSolver | None = None) -> Predictor:
         """A Predictor around a :class:`PoseSession` opened elsewhere (e.g. a benchmark's); ``seed`` seeds
         the sampling generator only (the session's memory noise was seeded when it was opened)."""
         _check_max_depth(max_depth)
+        if pose_solver is not None:
+            check_pose_solver(pose_solver)
         predictor = cls.__new__(cls)
-        predictor._attach(session, None, seed, max_depth)
+        predictor._attach(session, None, seed, max_depth, pose_solver)
         return predictor
 
     def _attach(self, session: PoseSession, memory_bank: str | os.PathLike | None, seed: int,
-                max_depth: float | None) -> None:
+                max_depth: float | None, pose_solver: PoseSolver | None) -> None:
         self.session = session
         self.model_dir = Path(session.model_dir)
         self.manifest = self.session.manifest
+        self.pose_solver: str = pose_solver if pose_solver is not None else self.manifest.pose_solver
         prep = self.manifest.preprocessing
         self.category_set = self.manifest.category_set  # the labels this model knows (mempose.categories)
         self.categories: list[str] = list(self.category_set.names)
@@ -338,11 +351,14 @@ class Predictor:
             )
             timing.update({("sampling" if stage == "fps" else stage): ms for stage, ms in batch.timing_ms.items()})
             post = time.perf_counter()
+            rotations, translations, sizes = solve_poses(self.pose_solver, batch.rotation, batch.translation,
+                                                         batch.size, batch.kpt_nocs, batch.keypoints)
             for k, (pose, _) in enumerate(ready):
-                rotation, translation, size = batch.rotation[k], batch.translation[k], batch.size[k]
+                rotation, translation, size = rotations[k], translations[k], sizes[k]
                 if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))
                         and np.all(np.isfinite(size))):
-                    pose.status, pose.error = "error", "non-finite pose from the network (NaN or inf in R, t or size)"
+                    pose.status, pose.error = "error", ("non-finite pose from the network (NaN or inf in R, t or size"
+                                                        + _SOLVER_NOTE.get(self.pose_solver, "") + ")")
                     continue
                 pose.R, pose.t, pose.size = (rotation.astype(np.float64), translation.astype(np.float64),
                                              size.astype(np.float64))
