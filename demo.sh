@@ -11,7 +11,9 @@ OUT=out/demo
 FRAMES=${FRAMES:-24}
 mkdir -p "$OUT"
 "$BIN/mempose-synth" --out "$OUT/data" --frames "$FRAMES" --seed 100 --split test --overwrite
-"$BIN/mempose-export" models/tiny.pt -o "$OUT/model" --overwrite
+# --pose-solver umeyama: the shipped model's poses from its keypoint correspondences where they fit
+# (docs/shipped_model.md); without it, the paper's regressed pose
+"$BIN/mempose-export" models/tiny.pt -o "$OUT/model" --overwrite --pose-solver umeyama
 "$BIN/mempose-run" --images "$OUT/data" --model "$OUT/model" --out "$OUT/run" --vis --threads 2 --overwrite
 "$BIN/mempose-eval" "$OUT/run/results" --json "$OUT/metrics.json" --overwrite
 echo "poses: $OUT/run/poses.jsonl  visualisations: $OUT/run/vis/  metrics: $OUT/metrics.json"

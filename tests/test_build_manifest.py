@@ -83,7 +83,8 @@ def pre_issue_12_manifest(model: MemPose, files: dict[str, str], checkpoint: Pat
         "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
         "files": [*files.values(), *(["memory_bank.npz"] if mem is not None else [])],
         "verification": None,
-        "pose_solver": "regression",  # added later (mempose.runtime.pose_solver): the default, the paper's
+        # added later (mempose.runtime.pose_solver): the default, the paper's
+        "pose_solver": {"name": "regression", "max_residual": None},
     }
 
 
@@ -93,7 +94,7 @@ def test_the_pose_solver_goes_into_the_manifest_and_an_unknown_one_is_refused_fi
     torch.manual_seed(3)
     model = MemPose(get_preset("tiny").replace(memory_length=0)).eval()
     built = model_manifest(model, GRAPH_FILES, tmp_path / "base.pt", 17, pose_solver="umeyama")
-    assert built["pose_solver"] == "umeyama"
+    assert built["pose_solver"] == {"name": "umeyama", "max_residual": 0.05}
     with pytest.raises(ValueError, match="pose solver must be one of regression, umeyama"):
         export_model(tmp_path / "missing.pt", tmp_path / "out", pose_solver="ransac")
     assert sorted(tmp_path.iterdir()) == []  # refused before the checkpoint or the output was looked at

@@ -254,8 +254,15 @@ TAMPERINGS = [
                                                  "accuracy": None, "passed": None}),
      r'int8\.graphs\["encoder"\] must be a plain file name inside the model directory'),
     ("int8-a-string", setter("int8", "yes"), r"int8 must be an object"),
-    ("pose-solver-unknown", setter("pose_solver", "ransac"), r"pose_solver must be one of \['regression', 'umeyama'\]"),
-    ("pose-solver-a-number", setter("pose_solver", 1), r"pose_solver must be a non-empty string"),
+    ("pose-solver-unknown", setter("pose_solver.name", "ransac"),
+     r"pose_solver\.name must be one of \['regression', 'umeyama'\]"),
+    ("pose-solver-a-string", setter("pose_solver", "umeyama"), r"pose_solver must be an object"),
+    ("pose-solver-residual-negative", setter("pose_solver", {"name": "umeyama", "max_residual": -0.05}),
+     r"pose_solver\.max_residual must be >= 0"),
+    ("pose-solver-residual-for-regression", setter("pose_solver.max_residual", 0.05),
+     r"pose_solver\.max_residual must be a number for umeyama and null for regression"),
+    ("pose-solver-umeyama-without-residual", setter("pose_solver.name", "umeyama"),
+     r"pose_solver\.max_residual must be a number for umeyama and null for regression"),
 ]
 
 
@@ -284,14 +291,14 @@ def test_the_exported_manifest_loads_and_each_tampering_starts_from_it(model_dir
 
 
 def test_the_pose_solver_is_the_manifests_and_regression_without_one(model_dir):
-    assert load_manifest(model_dir).pose_solver == "regression"
+    assert load_manifest(model_dir).pose_solver == {"name": "regression", "max_residual": None}
     data = read(model_dir)
-    data["pose_solver"] = "umeyama"
+    data["pose_solver"] = {"name": "umeyama", "max_residual": 0.08}
     rewrite(model_dir, data)
-    assert load_manifest(model_dir).pose_solver == "umeyama"
+    assert load_manifest(model_dir).pose_solver == {"name": "umeyama", "max_residual": 0.08}
     del data["pose_solver"]  # an export from before the field
     rewrite(model_dir, data)
-    assert load_manifest(model_dir).pose_solver == "regression"
+    assert load_manifest(model_dir).pose_solver == {"name": "regression", "max_residual": None}
 
 
 JUNK_VALUES = (None, True, -1, 0, 2.5, 10**400, math.nan, -math.inf, "", "x", [], [1], {}, {"a": 1})

@@ -247,23 +247,54 @@ def test_a_predictor_around_an_open_session_gives_the_same_poses(predictor, fram
         PredictorClass.from_session(predictor.session, max_depth=-1.0)
 
 
+def _with_pose_solver(tiny_model_dir, target, solver):
+    shutil.copytree(tiny_model_dir, target)
+    data = json.loads((target / MANIFEST_NAME).read_text())
+    data["pose_solver"] = solver
+    data["files"] = list(data["files"])
+    write_manifest(target, data)
+    return target
+
+
+def _recording(predictor):
+    """The graphs' outputs of each call, kept as they pass (the session itself runs)."""
+    batches = []
+    run_graphs = predictor.session.predict
+    predictor.session.predict = lambda *args, **kwargs: batches.append(run_graphs(*args, **kwargs)) or batches[-1]
+    return batches
+
+
 def test_the_umeyama_solver_fits_the_heads_keypoint_nocs_and_keeps_its_size(predictor, tiny_model_dir, frame,
                                                                            tmp_path):
     from mempose.geometry.umeyama import umeyama_similarity
+    from mempose.runtime.pose_solver import solve_poses
 
     assert predictor.pose_solver == "regression"  # the export's default, the paper's
-    fitted = Predictor(tiny_model_dir, threads=1, pose_solver="umeyama")
-    batches = []  # the graphs' outputs of the call, kept as they pass (the session itself runs)
-    run_graphs = fitted.session.predict
-    fitted.session.predict = lambda *args, **kwargs: batches.append(run_graphs(*args, **kwargs)) or batches[-1]
     items = instances_of(frame)
-    poses = fitted.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
     regressed = predictor.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
+    assert all(p.ok and p.pose_from == "regression" for p in regressed)
+    # The argument overrides the manifest; the residual limit is then the library's.
+    overridden = Predictor(tiny_model_dir, threads=1, pose_solver="umeyama")
+    batches = _recording(overridden)
+    poses = overridden.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
+    (batch,) = batches
+    rotation, translation, _, fitted = solve_poses("umeyama", batch.rotation, batch.translation, batch.size,
+                                                   batch.kpt_nocs, batch.keypoints)
+    for k, pose in enumerate(poses):
+        np.testing.assert_array_equal(pose.R, rotation[k])
+        np.testing.assert_array_equal(pose.t, translation[k])
+        assert pose.pose_from == ("umeyama" if fitted[k] else "regression")
+    # A manifest whose limit admits every fit (this model's weights are random, its fits poor).
+    everything = Predictor(_with_pose_solver(tiny_model_dir, tmp_path / "all", {"name": "umeyama",
+                                                                              "max_residual": 1e9}), threads=1)
+    assert everything.pose_solver == "umeyama" and everything.pose_solver_max_residual == 1e9
+    batches = _recording(everything)
+    poses = everything.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
     (batch,) = batches
     _, rotation, translation = umeyama_similarity(batch.kpt_nocs, batch.keypoints)
     assert len(poses) == len(items) > 0
     for k, (pose, plain) in enumerate(zip(poses, regressed)):
-        assert pose.ok and plain.ok, (pose.error, plain.error)
+        assert pose.ok and pose.pose_from == "umeyama", pose.error
         np.testing.assert_array_equal(pose.R, rotation[k])
         np.testing.assert_array_equal(pose.t, translation[k])
         np.testing.assert_array_equal(plain.R, batch.rotation[k])  # the same graphs' outputs, regressed
@@ -272,18 +303,12 @@ def test_the_umeyama_solver_fits_the_heads_keypoint_nocs_and_keeps_its_size(pred
         np.testing.assert_array_equal(pose.size, plain.size)
         np.testing.assert_allclose(pose.sRT[:3, :3], pose.R * np.linalg.norm(pose.size))
         assert not np.allclose(pose.R, plain.R, atol=1e-3)
-    # the manifest's solver is the default; an argument overrides it
-    model = tmp_path / "model"
-    shutil.copytree(tiny_model_dir, model)
-    data = json.loads((model / MANIFEST_NAME).read_text())
-    data["pose_solver"] = "umeyama"
-    data["files"] = list(data["files"])
-    write_manifest(model, data)
-    from_manifest = Predictor(model, threads=1)
-    assert from_manifest.pose_solver == "umeyama"
-    again = from_manifest.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7)
-    assert all(np.array_equal(a.T, b.T) for a, b in zip(again, poses))
-    assert Predictor(model, threads=1, pose_solver="regression").pose_solver == "regression"
+    # A limit of 0 admits none: the regression's poses, bit for bit.
+    none = Predictor(_with_pose_solver(tiny_model_dir, tmp_path / "none", {"name": "umeyama", "max_residual": 0.0}),
+                     threads=1)
+    for pose, plain in zip(none.predict(frame.rgb, frame.depth_m, frame.intrinsics, items, seed=7), regressed):
+        assert pose.pose_from == "regression" and np.array_equal(pose.T, plain.T)
+    assert Predictor(tmp_path / "all", threads=1, pose_solver="regression").pose_solver == "regression"
 
 
 def test_an_unknown_pose_solver_is_refused_before_the_model_is_read(tmp_path):

@@ -74,15 +74,21 @@ def test_evaluate_next_model_writes_both_memory_rows_and_refuses_a_missing_check
     env = {"EVAL_DIR": str(tmp_path / "eval"), "HELDOUT": str(rendered_frames)}
     done = evaluate(str(tiny_checkpoint), env)
     assert done.returncode == 0, done.stderr[-2000:]
-    rows = {}
-    for mode in ("frozen", "update"):
-        rows[mode] = json.loads((tmp_path / "eval" / "tiny" / f"{mode}.metrics.json").read_text())
-        assert set(rows[mode]["per_class"]) and "10deg5cm" in rows[mode]["mean"]
+    runs = ("frozen", "update", "frozen_umeyama", "update_umeyama")
+    for run in runs:
+        row = json.loads((tmp_path / "eval" / "tiny" / f"{run}.metrics.json").read_text())
+        assert set(row["per_class"]) and "10deg5cm" in row["mean"]
     assert not (tmp_path / "eval" / "tiny" / "none.metrics.json").exists()
-    rotations = {mode: [obj["R"] for line in (tmp_path / "eval" / "tiny" / f"run_{mode}" / "poses.jsonl").open()
-                        for obj in json.loads(line)["objects"]] for mode in ("frozen", "update")}
+    objects = {run: [obj for line in (tmp_path / "eval" / "tiny" / f"run_{run}" / "poses.jsonl").open()
+                     for obj in json.loads(line)["objects"]] for run in runs}
+    rotations = {run: [obj["R"] for obj in found] for run, found in objects.items()}
     assert len(rotations["frozen"]) == len(rotations["update"]) > 0
     assert rotations["frozen"] != rotations["update"]  # the warm random memory is updated and read
+    assert {obj["pose_from"] for obj in objects["frozen"]} == {"regression"}
+    manifest = json.loads((tmp_path / "eval" / "tiny" / "model" / "manifest.json").read_text())
+    assert manifest["pose_solver"] == {"name": "umeyama", "max_residual": 0.05}  # how the shipped model is exported
+    summary = json.loads((tmp_path / "eval" / "tiny" / "run_frozen_umeyama" / "summary.json").read_text())
+    assert summary["pose_solver"] == "umeyama"
     again = evaluate(str(tiny_checkpoint), env)  # a rerun replaces its own outputs
     assert again.returncode == 0, again.stderr[-2000:]
     missing = evaluate(str(tmp_path / "missing.pt"), env)
@@ -96,7 +102,7 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
     done = subprocess.run(["bash", str(tmp_path / "scripts" / "next_model_data.sh"), "heldout", "bogus"],
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
-        "next_model_data.sh: unknown part 'bogus' (train, heldout or wide)"]
+        "next_model_data.sh: unknown part 'bogus' (train, heldout, wide or val)"]
     assert not (tmp_path / "out").exists()
 
 
@@ -189,3 +195,23 @@ def test_rotation_errors_splits_tilt_and_yaw_per_class_and_handle_visibility(tmp
     assert refused.returncode == 2 and "refusing" in refused.stderr and foreign.read_text() == '{"mine": 1}\n'
     missing = script("rotation_errors.py", str(tmp_path / "nothing"))
     assert missing.returncode == 2 and missing.stderr.count("\n") == 1
+
+
+def test_choose_pose_solver_compares_the_solvers_on_one_set_of_graph_outputs(rendered_frames, tmp_path):
+    from mempose.export.exporter import export_model
+
+    shipped = tmp_path / "shipped"  # the trained model: a random one is within no threshold either way
+    export_model(ROOT / "models" / "tiny.pt", shipped, verify_frames=1, log=lambda _: None)
+    done = script("choose_pose_solver.py", str(shipped), str(rendered_frames), "--limits", "0,1e9")
+    assert done.returncode == 0, done.stderr
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in done.stdout.splitlines()
+            if line.startswith("| ") and not line.startswith("| solver")}
+    assert list(rows) == ["regression", "umeyama 0", "umeyama 1e+09", "umeyama, every fit"]
+    assert rows["umeyama 0"] == rows["regression"]  # a limit of 0 admits no fit
+    assert rows["umeyama 1e+09"] == rows["umeyama, every fit"]
+    assert rows["regression"] != rows["umeyama, every fit"]
+    for args, message in ((["--limits", "0.05,x"], "comma-separated numbers"), (["--limits", "-1"], ">= 0")):
+        bad = script("choose_pose_solver.py", str(shipped), str(rendered_frames), *args)
+        assert bad.returncode == 2 and message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    missing = script("choose_pose_solver.py", str(shipped), str(tmp_path / "none"))
+    assert missing.returncode == 2 and "not a folder" in missing.stderr

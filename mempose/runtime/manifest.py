@@ -62,6 +62,7 @@ from mempose.conventions import (
     POSE_SOLVERS,
     RGB_MEAN,
     RGB_STD,
+    UMEYAMA_MAX_RESIDUAL,
 )
 from mempose.errors import MemPoseError
 
@@ -343,7 +344,7 @@ MANIFEST_SCHEMA: Check = record(
                               "options": mapping(anything()), "accuracy": nullable(mapping(anything())),
                               "passed": nullable(boolean())}),
               # mempose.runtime.pose_solver; absent (exports before it): the paper's regression
-              "pose_solver": text(POSE_SOLVERS)},
+              "pose_solver": record({"name": text(POSE_SOLVERS), "max_residual": nullable(number(minimum=0))})},
     extra=True,
 )
 
@@ -394,6 +395,10 @@ CONSISTENCY_RULES: tuple[tuple[str, Callable[[dict[str, Any]], bool], str], ...]
     ("memory.dim",
      lambda d: d["memory"]["dim"] == d["config"]["point_channels"] + d["config"]["image_channels"],
      "must equal config.point_channels + config.image_channels"),
+    ("pose_solver.max_residual",
+     lambda d: "pose_solver" not in d
+     or (d["pose_solver"]["max_residual"] is None) == (d["pose_solver"]["name"] == "regression"),
+     "must be a number for umeyama and null for regression"),
     ("memory.file", lambda d: (d["memory"]["file"] is not None) == d["memory"]["enabled"],
      "must name the bank file exactly when memory is enabled"),
     ("memory.strategy",
@@ -495,10 +500,10 @@ class Manifest:
         return self.data.get("int8")
 
     @property
-    def pose_solver(self) -> str:
-        """How poses come out of the pose head (:mod:`mempose.runtime.pose_solver`; ``mempose-export
-        --pose-solver``); a manifest without the field: the paper's ``regression``."""
-        return self.data.get("pose_solver", DEFAULT_POSE_SOLVER)
+    def pose_solver(self) -> dict[str, Any]:
+        """``{"name", "max_residual"}``: how poses come out of the pose head (:mod:`mempose.runtime.pose_solver`;
+        ``mempose-export --pose-solver``); a manifest without the field: the paper's ``regression``."""
+        return self.data.get("pose_solver", pose_solver_section(DEFAULT_POSE_SOLVER))
 
     def graph(self, name: str) -> GraphSpec:
         return GraphSpec.from_dict(self.data["graphs"][name])
@@ -546,6 +551,12 @@ def memory_section(dim: int, length: int = 0, strategy: str | None = None, gumbe
     }
 
 
+def pose_solver_section(name: str) -> dict[str, Any]:
+    """The manifest's ``pose_solver``: the solver's name and, for ``umeyama``, its residual limit
+    (:data:`~mempose.conventions.UMEYAMA_MAX_RESIDUAL`; null for ``regression``)."""
+    return {"name": name, "max_residual": UMEYAMA_MAX_RESIDUAL if name == "umeyama" else None}
+
+
 def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], memory: dict[str, Any],
                    source_checkpoint: str, opset: int, versions: Mapping[str, str],
                    image_features: str | None = None, pose_solver: str = DEFAULT_POSE_SOLVER) -> dict[str, Any]:
@@ -579,7 +590,7 @@ def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], m
         "versions": dict(versions),
         "files": [*(graphs[name].file for name in GRAPH_NAMES), *([memory["file"]] if memory["enabled"] else [])],
         "verification": None,
-        "pose_solver": pose_solver,
+        "pose_solver": pose_solver_section(pose_solver),
     }
 
 

@@ -4,12 +4,18 @@
 
 ``umeyama``: the rotation and translation of the least-squares similarity fit
 (:func:`mempose.geometry.umeyama.umeyama_similarity`) that maps the head's keypoint NOCS coordinates
-onto the keypoints in the camera frame, the classical NOCS solver applied to the network's own
-correspondences; the size stays the regressed one (the fit's scale only says the diagonal, the head
-gives the extents). Why a second solver: a network trained far less than the paper's (the CPU preset,
-docs/shipped_model.md) predicts the correspondences more precisely than it regresses the pose from
-them. The fit's NOCS frame is the one the NOCS loss trains: ``R^T (k - t) / |size|``, so a perfect
-head gives the true pose under both solvers.
+onto the keypoints in the camera frame (the classical NOCS solver on the network's own
+correspondences), for each object whose correspondences the fit explains: RMS residual at most
+``max_residual`` (:data:`~mempose.conventions.UMEYAMA_MAX_RESIDUAL`, 5 %) of the regressed box
+diagonal. The other objects keep the regression, as do those whose fit is undefined (coincident or
+non-finite NOCS). The size is always the regressed one (the fit's scale gives the diagonal only).
+
+Why: a network trained far less than the paper's (the CPU preset) predicts the keypoint NOCS more
+precisely than it regresses the pose from them, except where its NOCS are not a rigid copy of the
+object (the mug, whose handle yaw it has not learned: RMS residuals of 7-8 % against 2-5 % for the
+other classes); docs/shipped_model.md has the measurements and how the 5 % was chosen. The NOCS frame
+is the one the NOCS loss trains, ``R^T (k - t) / |size|``, so a perfect head gives the true pose under
+both solvers.
 
 The solver is recorded in the model directory's manifest (``mempose-export --pose-solver``) and can be
 overridden per run (``mempose-run --pose-solver``, ``Predictor(pose_solver=...)``).
@@ -18,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mempose.conventions import POSE_SOLVERS
+from mempose.conventions import POSE_SOLVERS, UMEYAMA_MAX_RESIDUAL
 from mempose.geometry.umeyama import umeyama_similarity
 
 __all__ = ["check_pose_solver", "solve_poses"]
@@ -32,23 +38,34 @@ def check_pose_solver(solver: object) -> str:
 
 
 def solve_poses(solver: str, rotation: np.ndarray, translation: np.ndarray, size: np.ndarray,
-                kpt_nocs: np.ndarray, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rotation (B, 3, 3), translation (B, 3), size (B, 3)) in float64, camera frame, metres.
+                kpt_nocs: np.ndarray, keypoints: np.ndarray, max_residual: float = UMEYAMA_MAX_RESIDUAL,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rotation (B, 3, 3), translation (B, 3), size (B, 3), fitted (B,) bool), float64, camera frame.
 
     Args:
         solver: one of :data:`~mempose.conventions.POSE_SOLVERS`.
-        rotation, translation, size: the pose head's regressed pose, (B, 3, 3), (B, 3), (B, 3).
+        rotation, translation, size: the pose head's regressed pose, (B, 3, 3), (B, 3), (B, 3) metres.
         kpt_nocs: (B, M, 3) the head's NOCS coordinates of the keypoints.
-        keypoints: (B, M, 3) the keypoints in the camera frame.
+        keypoints: (B, M, 3) the keypoints in the camera frame, metres.
+        max_residual: ``umeyama`` only: the largest RMS fit residual, as a fraction of ``|size|``, for
+            which the fit replaces the regressed R and t.
 
-    A set of keypoint NOCS that all coincide has no fit: its rotation and translation are NaN
-    (the caller's finite check reports the object).
+    ``fitted`` marks the objects whose R and t are the fit's (all False for ``regression``).
     """
     check_pose_solver(solver)
-    rotation = np.asarray(rotation, dtype=np.float64)
-    translation = np.asarray(translation, dtype=np.float64)
+    rotation = np.array(rotation, dtype=np.float64)
+    translation = np.array(translation, dtype=np.float64)
     size = np.asarray(size, dtype=np.float64)
+    fitted = np.zeros(len(rotation), dtype=bool)
     if solver == "regression" or len(rotation) == 0:
-        return rotation, translation, size
-    _, rotation, translation = umeyama_similarity(kpt_nocs, keypoints)
-    return rotation, translation, size
+        return rotation, translation, size, fitted
+    kpt_nocs = np.asarray(kpt_nocs, dtype=np.float64)
+    keypoints = np.asarray(keypoints, dtype=np.float64)
+    scale, fit_rotation, fit_translation = umeyama_similarity(kpt_nocs, keypoints)
+    mapped = scale[:, None, None] * np.einsum("bij,bmj->bmi", fit_rotation, kpt_nocs) + fit_translation[:, None, :]
+    rms = np.sqrt(np.mean(np.sum((mapped - keypoints) ** 2, axis=-1), axis=-1))
+    with np.errstate(invalid="ignore"):  # NaN (an undefined fit) compares False: the regression stays
+        fitted = rms <= max_residual * np.linalg.norm(size, axis=-1)
+    rotation[fitted] = fit_rotation[fitted]
+    translation[fitted] = fit_translation[fitted]
+    return rotation, translation, size, fitted

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mempose.conventions import Backend, Intrinsics, MemoryMode, PoseSolver, Precision
+from mempose.conventions import UMEYAMA_MAX_RESIDUAL, Backend, Intrinsics, MemoryMode, PoseSolver, Precision
 from mempose.data.preprocess import (
     InstanceError,
     depth_to_metres,
@@ -49,9 +49,6 @@ from mempose.runtime.pose_solver import check_pose_solver, solve_poses
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
 
 __all__ = ["InstanceMask", "ObjectPose", "Predictor", "pose_matrices"]
-
-# What a non-finite pose can also come from, per solver (the regression's R, t, size are the graph's own).
-_SOLVER_NOTE = {"umeyama": "; the umeyama solver: the keypoint NOCS are non-finite or all coincide"}
 
 # Per-call stages, in order (``sampling`` is the FPS index chain; ``fps`` stays free for frames/s).
 STAGES = ("preprocess", "sampling", "encoder", "memory_update", "memory_read", "pose_head", "postprocess")
@@ -75,8 +72,9 @@ class ObjectPose:
     """The pose of one object, camera frame, metres (conventions: :mod:`mempose.conventions`).
 
     ``R`` (3, 3), ``t`` (3,), ``size`` (3,) box extents, ``T`` (4, 4) rigid camera <- object,
-    ``sRT`` (4, 4) the NOCS form (upper block ``|size| R``). They are None when ``status`` is
-    ``"error"``; ``error`` then says why. ``timing_ms`` is the per-stage time of the call that posed it
+    ``sRT`` (4, 4) the NOCS form (upper block ``|size| R``); ``pose_from``: where R and t come from,
+    ``"regression"`` or ``"umeyama"`` (the fit, :mod:`mempose.runtime.pose_solver`). They are None
+    when ``status`` is ``"error"``; ``error`` then says why. ``timing_ms`` is the per-stage time of the call that posed it
     (shared by the objects of one call).
     """
 
@@ -91,6 +89,7 @@ class ObjectPose:
     size: np.ndarray | None = None
     T: np.ndarray | None = None
     sRT: np.ndarray | None = None
+    pose_from: str | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -168,7 +167,11 @@ class Predictor:
         self.session = session
         self.model_dir = Path(session.model_dir)
         self.manifest = self.session.manifest
-        self.pose_solver: str = pose_solver if pose_solver is not None else self.manifest.pose_solver
+        solver = self.manifest.pose_solver
+        self.pose_solver: str = pose_solver if pose_solver is not None else solver["name"]
+        # the manifest's residual limit when it names umeyama, else the library's
+        self.pose_solver_max_residual = (solver["max_residual"] if solver["name"] == "umeyama"
+                                         else UMEYAMA_MAX_RESIDUAL)
         prep = self.manifest.preprocessing
         self.category_set = self.manifest.category_set  # the labels this model knows (mempose.categories)
         self.categories: list[str] = list(self.category_set.names)
@@ -351,18 +354,19 @@ class Predictor:
             )
             timing.update({("sampling" if stage == "fps" else stage): ms for stage, ms in batch.timing_ms.items()})
             post = time.perf_counter()
-            rotations, translations, sizes = solve_poses(self.pose_solver, batch.rotation, batch.translation,
-                                                         batch.size, batch.kpt_nocs, batch.keypoints)
+            rotations, translations, sizes, fitted = solve_poses(
+                self.pose_solver, batch.rotation, batch.translation, batch.size, batch.kpt_nocs, batch.keypoints,
+                self.pose_solver_max_residual)
             for k, (pose, _) in enumerate(ready):
                 rotation, translation, size = rotations[k], translations[k], sizes[k]
                 if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))
                         and np.all(np.isfinite(size))):
-                    pose.status, pose.error = "error", ("non-finite pose from the network (NaN or inf in R, t or size"
-                                                        + _SOLVER_NOTE.get(self.pose_solver, "") + ")")
+                    pose.status, pose.error = "error", "non-finite pose from the network (NaN or inf in R, t or size)"
                     continue
                 pose.R, pose.t, pose.size = (rotation.astype(np.float64), translation.astype(np.float64),
                                              size.astype(np.float64))
                 pose.T, pose.sRT = pose_matrices(pose.R, pose.t, pose.size)
+                pose.pose_from = "umeyama" if fitted[k] else "regression"
             timing["postprocess"] = (time.perf_counter() - post) * 1e3
         return poses
 

@@ -386,7 +386,7 @@ class Runner:
                     obj.update(status="error", error="non-finite pose (T or sRT not finite)")
                 else:
                     obj.update(R=pose.R.tolist(), t=pose.t.tolist(), size=pose.size.tolist(), T=pose.T.tolist(),
-                               sRT=pose.sRT.tolist())
+                               sRT=pose.sRT.tolist(), pose_from=pose.pose_from)
             record["objects"] = objects
             failed = [o for o in objects if o["status"] != "ok"]
             if failed and len(failed) == len(objects):  # a frame of no objects is ok with zero objects
