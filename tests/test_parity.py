@@ -51,6 +51,7 @@ def test_compare_sessions_of_real_sessions_without_torch(tiny_model_dir):
     assert same["rotation_deg"]["max"] == 0.0 and same["translation_cm"]["max"] == 0.0
     # 2 deg turn and 0.3 cm on every axis (0.52 cm): outside 1 deg and 0.5 cm, so it fails
     assert turned["objects"] == 4 and turned["passed"] is False and turned["fraction_within"] == 0.0
+    assert turned["pose_solver"] == "regression"  # the export's default
     for stat in ("median", "max"):
         assert abs(turned["rotation_deg"][stat] - 2.0) < 1e-3
         assert abs(turned["translation_cm"][stat] - 0.3 * 3 ** 0.5) < 1e-3
@@ -59,3 +60,25 @@ def test_compare_sessions_of_real_sessions_without_torch(tiny_model_dir):
     assert turned["criterion"] == {"rotation_deg": 1.0, "translation_cm": 0.5, "min_fraction": 0.95}
     assert out["table"][0].startswith("  turned vs fp32 on 4 objects (mempose-synth test split, seed 9001")
     assert out["table"][-1].endswith("0.0% (need 95%): FAILED")
+
+
+def test_compare_sessions_compares_the_poses_of_the_manifests_pose_solver(tiny_model_dir, tmp_path):
+    """With umeyama (a limit every fit passes) the poses compared are the fits of the keypoint NOCS, which
+    a turn of the regressed rotation and a shift of the regressed translation do not touch."""
+    import os
+    import shutil
+
+    from mempose.runtime.manifest import MANIFEST_NAME, write_manifest
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model_dir, model, copy_function=os.link)  # write_manifest replaces the manifest
+    data = json.loads((model / MANIFEST_NAME).read_text())
+    data["pose_solver"] = {"name": "umeyama", "max_residual": 1e9}
+    data["files"] = list(data["files"])
+    write_manifest(model, data)
+    result = subprocess.run([sys.executable, "-c", PARITY_WITHOUT_TORCH, str(model)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    turned = json.loads(result.stdout)["turned"]
+    assert turned["pose_solver"] == "umeyama" and turned["passed"] is True
+    assert turned["rotation_deg"]["max"] == 0.0 and turned["translation_cm"]["max"] == 0.0

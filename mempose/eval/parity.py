@@ -30,6 +30,7 @@ from mempose.data import synth
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.data.shapes import CATEGORIES
 from mempose.errors import MemPoseError
+from mempose.runtime.pose_solver import solve_batch
 
 DEFAULT_TEST_OBJECTS = 64
 TEST_SET_SEED = 9001  # mempose-synth test split; training used seeds 1 and 2 (models/README.md)
@@ -141,7 +142,10 @@ def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST
     """Pose differences between two :class:`PoseSession` of one model on rendered test objects.
 
     ``reference`` is the fp32 session, ``candidate`` the one under test (int8 graphs, OpenVINO
-    bf16, ...); both must run frozen memory, so that both see the same bank. ``batches``: the
+    bf16, ...); both must run frozen memory, so that both see the same bank. The poses compared are
+    those the runtime reports: the graphs' outputs through the model manifest's pose solver
+    (:mod:`mempose.runtime.pose_solver`), so that a fit near its residual limit that one precision
+    takes and the other does not counts too. ``batches``: the
     :func:`rendered_test_batches` of (``objects``, ``seed``) when already rendered (several
     candidates), else rendered here. Returns the accuracy record: per-object differences, their
     median / p95 / max, the fraction within both tolerances and ``passed`` (that fraction >=
@@ -150,13 +154,15 @@ def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST
     if batches is None:
         batches = list(rendered_test_batches(objects, reference.num_points, reference.image_size,
                                              reference.categories, seed))
+    solver = reference.manifest.pose_solver
     rotation, translation, size, category = [], [], [], []
     for batch in batches:
         args = (batch["rgb"], batch["points"], batch["choose_idx"], batch["category"])
-        ref, got = reference.predict(*args), candidate.predict(*args)
-        rotation.append(rotation_angle_deg_chord(ref.rotation, got.rotation))
-        translation.append(np.linalg.norm(ref.translation.astype(np.float64) - got.translation, axis=1) * 100)
-        size.append(np.linalg.norm(ref.size.astype(np.float64) - got.size, axis=1) * 100)
+        ref_r, ref_t, ref_s, _ = solve_batch(reference.predict(*args), solver["name"], solver["max_residual"])
+        got_r, got_t, got_s, _ = solve_batch(candidate.predict(*args), solver["name"], solver["max_residual"])
+        rotation.append(rotation_angle_deg_chord(ref_r, got_r))
+        translation.append(np.linalg.norm(ref_t - got_t, axis=1) * 100)
+        size.append(np.linalg.norm(ref_s - got_s, axis=1) * 100)
         category.extend(reference.categories[c] for c in batch["category"])
     rot, trans, sz = np.concatenate(rotation), np.concatenate(translation), np.concatenate(size)
     within = (rot <= rotation_tol_deg) & (trans <= translation_tol_cm)
@@ -164,6 +170,7 @@ def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST
     stand_ins = stand_in_categories(reference.categories)
     return {
         "objects": int(rot.size),
+        "pose_solver": solver["name"],
         "test_set": f"mempose-synth test split, seed {seed}, {TEST_VIEWS_PER_SCENE} views per scene, "
                     f"one batch per frame, frozen memory"
                     + (f"; objects of NOCS classes outside the set stand in for {', '.join(stand_ins)}"

@@ -27,7 +27,7 @@ import numpy as np
 from mempose.conventions import POSE_SOLVERS, UMEYAMA_MAX_RESIDUAL
 from mempose.geometry.umeyama import umeyama_similarity
 
-__all__ = ["check_pose_solver", "solve_poses"]
+__all__ = ["check_pose_solver", "solve_batch", "solve_poses"]
 
 
 def check_pose_solver(solver: object) -> str:
@@ -69,3 +69,11 @@ def solve_poses(solver: str, rotation: np.ndarray, translation: np.ndarray, size
     rotation[fitted] = fit_rotation[fitted]
     translation[fitted] = fit_translation[fitted]
     return rotation, translation, size, fitted
+
+
+def solve_batch(batch, solver: str, max_residual: float | None = None,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve_poses` of a :class:`~mempose.runtime.session.PoseBatch` (the graphs' outputs of
+    one call); ``max_residual`` None: :data:`~mempose.conventions.UMEYAMA_MAX_RESIDUAL`."""
+    limit = UMEYAMA_MAX_RESIDUAL if max_residual is None else max_residual
+    return solve_poses(solver, batch.rotation, batch.translation, batch.size, batch.kpt_nocs, batch.keypoints, limit)

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from mempose.conventions import UMEYAMA_MAX_RESIDUAL, Backend, Intrinsics, MemoryMode, PoseSolver, Precision
+from mempose.conventions import Backend, Intrinsics, MemoryMode, PoseSolver, Precision
 from mempose.data.preprocess import (
     InstanceError,
     depth_to_metres,
@@ -45,7 +45,7 @@ from mempose.data.preprocess import (
 )
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
-from mempose.runtime.pose_solver import check_pose_solver, solve_poses
+from mempose.runtime.pose_solver import check_pose_solver, solve_batch
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
 
 __all__ = ["InstanceMask", "ObjectPose", "Predictor", "pose_matrices"]
@@ -169,9 +169,8 @@ class Predictor:
         self.manifest = self.session.manifest
         solver = self.manifest.pose_solver
         self.pose_solver: str = pose_solver if pose_solver is not None else solver["name"]
-        # the manifest's residual limit when it names umeyama, else the library's
-        self.pose_solver_max_residual = (solver["max_residual"] if solver["name"] == "umeyama"
-                                         else UMEYAMA_MAX_RESIDUAL)
+        # the manifest's residual limit when it names umeyama (null for regression: the library's)
+        self.pose_solver_max_residual: float | None = solver["max_residual"]
         prep = self.manifest.preprocessing
         self.category_set = self.manifest.category_set  # the labels this model knows (mempose.categories)
         self.categories: list[str] = list(self.category_set.names)
@@ -354,9 +353,8 @@ class Predictor:
             )
             timing.update({("sampling" if stage == "fps" else stage): ms for stage, ms in batch.timing_ms.items()})
             post = time.perf_counter()
-            rotations, translations, sizes, fitted = solve_poses(
-                self.pose_solver, batch.rotation, batch.translation, batch.size, batch.kpt_nocs, batch.keypoints,
-                self.pose_solver_max_residual)
+            rotations, translations, sizes, fitted = solve_batch(batch, self.pose_solver,
+                                                                 self.pose_solver_max_residual)
             for k, (pose, _) in enumerate(ready):
                 rotation, translation, size = rotations[k], translations[k], sizes[k]
                 if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))
