@@ -212,3 +212,20 @@ def test_mempose_run_with_int8_graphs(int8_dir, tmp_path):
         angle = angle_deg(np.array([ref["R"]]), np.array([got["R"]]))[0]
         assert 0 < angle < 1.0
         assert np.linalg.norm(np.subtract(ref["t"], got["t"])) < 0.005
+
+
+def test_a_model_with_nothing_int8_applies_to_gets_its_fp32_directory_and_exit_1(tmp_path, capsys):
+    """The tiny preset without memory: a CNN image branch and every MatMul in an fp32 scope."""
+    torch.manual_seed(1)
+    checkpoint = tmp_path / "nomem.pt"
+    MemPose(get_preset("tiny").replace(memory_length=0)).save_checkpoint(checkpoint)
+    out = tmp_path / "model"
+    code = export_main([str(checkpoint), "-o", str(out), "--int8", "--int8-objects", "2", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1, err
+    assert "int8 graphs not written: encoder.onnx has no MatMul with a constant weight outside the fp32 scopes" \
+        in err[0] and f"the fp32 model directory {out} is valid" in err[0]
+    manifest = load_manifest(out)
+    assert manifest.int8 is None and not list(out.glob("*.int8.onnx"))
+    assert manifest.status == "complete" and manifest.verification["passed"] is True
+    PoseSession(out)

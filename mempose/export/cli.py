@@ -5,7 +5,8 @@
 poses (:mod:`mempose.runtime.pose_solver`; default: the paper's regression).
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
-says so) or the int8 graphs failed their accuracy check (the fp32 directory is written without them),
+says so), the int8 graphs failed their accuracy check or the model has no layer int8 applies to (the
+fp32 directory is written without them),
 2 usage error, an output path that is not ours to replace (checked before anything is read), or an
 unreadable or refused checkpoint. Ctrl-C exits 130 and SIGTERM 143, after removing the staging folder
 (an existing model directory stays as it was unless the new one was already in place).

@@ -261,6 +261,9 @@ def export_model(
         raise ExportError(f"verification failed: {worst} differs by {diffs[worst]:.3e} > {VERIFY_TOLERANCE:g} "
                           f"(the model directory {target} was written; its manifest records the failure)")
     if int8_report is not None and not int8_report.passed:
+        if int8_report.nothing is not None:
+            raise ExportError(f"int8 graphs not written: {int8_report.nothing}; the fp32 model directory "
+                              f"{target} is valid")
         if not int8_report.kept:
             raise ExportError(refusal_message(target, int8_report.accuracy))
         log(f"WARNING: the int8 graphs failed the accuracy check and were kept (--int8-force); {target}'s "

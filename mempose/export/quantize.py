@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,6 +76,11 @@ class QuantizeError(RuntimeError, MemPoseError):
     """A quantized graph is not a valid stand-in for its fp32 graph."""
 
 
+class NothingToQuantize(QuantizeError):
+    """The graph has no layer the int8 rules apply to (e.g. the tiny preset without memory: its image
+    branch is convolutions, and every MatMul is in an fp32 scope)."""
+
+
 @dataclass
 class Int8Report:
     """What :func:`quantize_model_dir` did. ``kept``: the int8 graphs are in the directory."""
@@ -83,8 +88,9 @@ class Int8Report:
     passed: bool
     kept: bool
     files: list[str]
-    accuracy: dict[str, Any]
+    accuracy: dict[str, Any] | None  # None: no check ran (``nothing``)
     options: dict[str, Any] = field(default_factory=dict)
+    nothing: str | None = None  # why no graph was quantized (NothingToQuantize), when none was
 
 
 def int8_file_name(fp32_file: str) -> str:
@@ -148,6 +154,18 @@ def scoped_matmuls(path: Path, scopes: tuple[str, ...] = FP32_SCOPES) -> list[st
     return names
 
 
+def quantizable_matmuls(path: Path, excluded: Sequence[str]) -> list[str]:
+    """The MatMul and Gemm nodes that dynamic quantization turns into integer ones: a constant weight (an
+    initializer: ``MatMulConstBOnly``) and not in ``excluded``."""
+    import onnx
+
+    graph = onnx.load(str(path), load_external_data=False).graph
+    weights = {t.name for t in graph.initializer}
+    skip = set(excluded)
+    return [node.name for node in graph.node if node.op_type in ("MatMul", "Gemm") and len(node.input) > 1
+            and node.input[1] in weights and node.name not in skip]
+
+
 def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool) -> list[str]:
     """Write the dynamic int8 version of the fp32 graph ``source`` to ``target`` and check it.
 
@@ -157,6 +175,9 @@ def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     excluded = sorted(set(vector_weight_matmuls(source)) | set(scoped_matmuls(source)))
+    if not quantizable_matmuls(source, excluded):
+        raise NothingToQuantize(f"{source.name} has no MatMul with a constant weight outside the fp32 scopes "
+                                f"({', '.join(FP32_SCOPES)}), so int8 has nothing to quantize")
     quant_logger = logging.getLogger()  # the quantizer warns about pre-processing through the root logger
     level = quant_logger.level
     quant_logger.setLevel(logging.ERROR)
@@ -244,6 +265,10 @@ def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
         write_manifest(model_dir, data)
         accuracy = compare_precisions(model_dir, objects, rotation_tol_deg, translation_tol_cm, min_fraction,
                                       threads=threads)
+    except NothingToQuantize as exc:  # the fp32 directory is the model; the caller says int8 was not made
+        _remove_int8(model_dir, graphs.values(), original)
+        log(f"int8: {exc}")
+        return Int8Report(False, False, [], None, nothing=str(exc))
     except BaseException:
         _remove_int8(model_dir, graphs.values(), original)
         raise
