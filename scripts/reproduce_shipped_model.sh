@@ -5,7 +5,7 @@
 # scripts/train_third_cycle.sh (train_next_model.sh to 4000, then the third cycle to 6000 on the
 # added 1200 frames of 256 instances per class) run twice side by side (with memory: models/tiny.pt;
 # without memory: the buffer-length-0 baseline), then export and evaluation (frozen and updating
-# memory, and none). About 6000 x 3-4 s = 5-7 hours on 2 cores (each training gets one).
+# memory, and none; each with the paper's regressed pose and with the shipped umeyama pose solver). About 6000 x 3-4 s = 5-7 hours on 2 cores (each training gets one).
 # Interrupted, run it again: the trainings continue from their last save (every 50 iterations) and
 # the rest is redone.
 # Bit-identical weights need the same CPU and thread count; models/tiny.pt itself was trained across
@@ -27,5 +27,8 @@ for name in tiny_c3 tiny_c3_nomem; do
   EVAL_DIR=$T/eval scripts/evaluate_next_model.sh "$T/$name.pt"
 done
 E=$T/eval
-"$BIN/python" scripts/ablation_table.py "none=$E/tiny_c3_nomem/none.metrics.json" \
-    "frozen=$E/tiny_c3/frozen.metrics.json" "updating=$E/tiny_c3/update.metrics.json"
+for solver in "" _umeyama; do  # the paper's regressed pose, then the shipped pose solver
+  echo "pose solver: ${solver:-_regression}" | tr -d _
+  "$BIN/python" scripts/ablation_table.py "none=$E/tiny_c3_nomem/none$solver.metrics.json" \
+      "frozen=$E/tiny_c3/frozen$solver.metrics.json" "updating=$E/tiny_c3/update$solver.metrics.json"
+done
