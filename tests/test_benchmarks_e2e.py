@@ -164,7 +164,10 @@ def test_housecat6d_protocol_scores_the_run_over_its_ten_classes(housecat6d_pipe
     assert list(table["mean"]) == SEVEN_COLUMNS
     header = next(line for line in printed.splitlines() if line.startswith("| class |"))
     assert header == "| class | IoU25 | IoU50 | IoU75 | 5°2cm | 5°5cm | 10°2cm | 10°5cm |"
-    assert sum(line.startswith("| ") for line in printed.splitlines()) == 1 + 1 + 10  # header, mean, classes
+    ap_part, _, recall_part = printed.partition("has the same score")  # ground-truth masks: tied scores
+    assert sum(line.startswith("| ") for line in ap_part.splitlines()) == 1 + 1 + 10  # header, mean, classes
+    assert sum(line.startswith("| ") for line in recall_part.splitlines()) == 1 + 1 + 10
+    assert "| class | 5°2cm | 5°5cm | 10°2cm | 10°5cm |" in recall_part.splitlines()
     present = {HOUSECAT6D.by_class_id(c).name for ids in HOUSECAT6D_FRAMES.values() for c in ids}
     for name, row in table["per_class"].items():
         if name in present:

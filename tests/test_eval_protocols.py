@@ -249,7 +249,9 @@ def write_pickle(path, payload) -> None:
 
 
 def table_lines(printed: str) -> list[str]:
-    return [line for line in printed.splitlines() if line.startswith("| ")]
+    """The AP table's lines (a recall table follows it when the scores tie)."""
+    ap_part = printed.partition("has the same score")[0]
+    return [line for line in ap_part.splitlines() if line.startswith("| ")]
 
 
 def test_cli_housecat6d_prints_ten_classes_and_writes_protocol(tmp_path, capsys):
@@ -264,7 +266,8 @@ def test_cli_housecat6d_prints_ten_classes_and_writes_protocol(tmp_path, capsys)
     assert [line.split("|")[1].strip() for line in lines[1:]] == ["mean", *HOUSECAT6D.names]
     assert lines[1].split("|")[5].strip() == "20.0"  # mean 5°2cm: (100 + 100 + 0) / 10
     data = json.loads(out_json.read_text())
-    assert list(data) == ["protocol", "category_set", "mean", "per_class"]
+    assert list(data) == ["protocol", "category_set", "mean", "per_class", "pose_recall", "tied_score_classes"]
+    assert list(data["pose_recall"]["per_class"]) == list(HOUSECAT6D.names)
     assert data["protocol"] == "housecat6d" and data["category_set"] == "housecat6d v1"
     assert data["mean"]["5deg2cm"] == pytest.approx(20.0)
 
