@@ -110,7 +110,7 @@ Backend = Literal["onnxruntime", "openvino"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 Precision = Literal["fp32", "int8", "bf16"]
 PRECISIONS: tuple[str, ...] = get_args(Precision)
-# How R and t come out of the pose head (mempose.runtime.pose_solver): "regression" = its regressed R
+# How R and t come out of the pose head (mempose.geometry.pose_solver): "regression" = its regressed R
 # and t (the paper's); "umeyama" = the similarity fit of its keypoint NOCS to the keypoints where the
 # fit's RMS residual is at most UMEYAMA_MAX_RESIDUAL of the box diagonal, else the regression.
 PoseSolver = Literal["regression", "umeyama"]

@@ -7,7 +7,7 @@
 MODEL_DIR is an exported model directory; each FRAMES folder holds labelled frames in the NOCS layout
 (mempose-synth writes them). Every labelled object is posed once with ground-truth masks (the
 Predictor, the runtime's preprocessing and graphs; sampling seed (0, frame index)), and the pose head's
-outputs of each frame are put through :func:`mempose.runtime.pose_solver.solve_poses` with every
+outputs of each frame are put through :func:`mempose.geometry.pose_solver.solve_poses` with every
 solver and limit, so the rows differ by the solver alone. Errors are the evaluator's
 (``pose_errors`` under the category set's symmetry rules); the shares are those of the trainer's
 validation, not an AP. Choose on frames that are not the set you report on: the shipped limit (5 %)
@@ -24,7 +24,7 @@ import numpy as np
 from mempose.cli_common import OneLineParser, UsageError, run_cli
 from mempose.data.frames import FrameError
 from mempose.eval.metrics import SymmetryRules, pose_errors, pose_symmetry_codes
-from mempose.runtime.pose_solver import solve_poses
+from mempose.geometry.pose_solver import solve_poses
 
 DEFAULT_LIMITS = "0.03,0.04,0.05,0.06,0.08"
 

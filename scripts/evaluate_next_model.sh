@@ -2,7 +2,7 @@
 # Evaluates one checkpoint of scripts/train_next_model.sh the way the README's tables are made:
 # export (verified against torch), mempose-run on the 60 held-out frames, mempose-eval (original NOCS
 # IoU, AP in %). A memory model gives two ablation rows (frozen, and --update-memory); a buffer-length-0
-# model gives the "none" row. Each row is run with both pose solvers (mempose.runtime.pose_solver): the
+# model gives the "none" row. Each row is run with both pose solvers (mempose.geometry.pose_solver): the
 # paper's regression (MODE.metrics.json) and umeyama, which the shipped model is exported with
 # (MODE_umeyama.metrics.json; the export records umeyama, the regression runs override it).
 #

@@ -83,7 +83,7 @@ def pre_issue_12_manifest(model: MemPose, files: dict[str, str], checkpoint: Pat
         "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__, "mempose": mempose.__version__},
         "files": [*files.values(), *(["memory_bank.npz"] if mem is not None else [])],
         "verification": None,
-        # added later (mempose.runtime.pose_solver): the default, the paper's
+        # added later (mempose.geometry.pose_solver): the default, the paper's
         "pose_solver": {"name": "regression", "max_residual": None},
     }
 

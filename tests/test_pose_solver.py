@@ -1,12 +1,12 @@
-"""mempose.runtime.pose_solver: which objects get the Umeyama fit, on correspondences made to order."""
+"""mempose.geometry.pose_solver: which objects get the Umeyama fit, on correspondences made to order."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from mempose.conventions import UMEYAMA_MAX_RESIDUAL
+from mempose.geometry.pose_solver import check_pose_solver, solve_poses
 from mempose.geometry.umeyama import umeyama_similarity
-from mempose.runtime.pose_solver import check_pose_solver, solve_poses
 
 
 def rot_y(deg: float) -> np.ndarray:

@@ -266,8 +266,8 @@ def _recording(predictor):
 
 def test_the_umeyama_solver_fits_the_heads_keypoint_nocs_and_keeps_its_size(predictor, tiny_model_dir, frame,
                                                                            tmp_path):
+    from mempose.geometry.pose_solver import solve_poses
     from mempose.geometry.umeyama import umeyama_similarity
-    from mempose.runtime.pose_solver import solve_poses
 
     assert predictor.pose_solver == "regression"  # the export's default, the paper's
     items = instances_of(frame)

@@ -30,7 +30,7 @@ from mempose.data import synth
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.data.shapes import CATEGORIES
 from mempose.errors import MemPoseError
-from mempose.runtime.pose_solver import solve_batch
+from mempose.geometry.pose_solver import solve_batch
 
 DEFAULT_TEST_OBJECTS = 64
 TEST_SET_SEED = 9001  # mempose-synth test split; training used seeds 1 and 2 (models/README.md)
@@ -144,7 +144,7 @@ def compare_sessions(reference: Any, candidate: Any, objects: int = DEFAULT_TEST
     ``reference`` is the fp32 session, ``candidate`` the one under test (int8 graphs, OpenVINO
     bf16, ...); both must run frozen memory, so that both see the same bank. The poses compared are
     those the runtime reports: the graphs' outputs through the model manifest's pose solver
-    (:mod:`mempose.runtime.pose_solver`), so that a fit near its residual limit that one precision
+    (:mod:`mempose.geometry.pose_solver`), so that a fit near its residual limit that one precision
     takes and the other does not counts too. ``batches``: the
     :func:`rendered_test_batches` of (``objects``, ``seed``) when already rendered (several
     candidates), else rendered here. Returns the accuracy record: per-object differences, their

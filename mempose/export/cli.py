@@ -2,7 +2,7 @@
 ``[--int8 [--int8-force] [--int8-objects K]] [--pose-solver regression|umeyama] [--quiet]``.
 
 ``--pose-solver`` is recorded in the manifest: how the runtime turns the pose head's outputs into
-poses (:mod:`mempose.runtime.pose_solver`; default: the paper's regression).
+poses (:mod:`mempose.geometry.pose_solver`; default: the paper's regression).
 
 Exit status: 0 exported (and verified), 1 verification failed (the directory is written, its manifest
 says so), the int8 graphs failed their accuracy check or the model has no layer int8 applies to (the

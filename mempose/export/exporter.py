@@ -45,6 +45,7 @@ from mempose.export.staging import (
 )
 from mempose.export.tracing import DEFAULT_OPSET, export_graphs, image_feature_tensor
 from mempose.export.verify import VERIFY_TOLERANCE, verify_export
+from mempose.geometry.pose_solver import check_pose_solver
 from mempose.memory_bank import MemoryBank
 from mempose.model.network import MemPose
 from mempose.runtime.manifest import (
@@ -57,7 +58,6 @@ from mempose.runtime.manifest import (
     memory_section,
     write_manifest,
 )
-from mempose.runtime.pose_solver import check_pose_solver
 
 # the export's API (random_valid_inputs lives in graphs; benchmarks/params.py takes it from here)
 __all__ = ["DEFAULT_OPSET", "ExportError", "ExportReport", "OutputDirRefused", "default_out_dir", "export_bank",
@@ -199,7 +199,7 @@ def export_model(
     With ``int8`` (or ``int8_force``) int8 graphs are added and checked against fp32 on
     ``int8_objects`` rendered objects (:mod:`mempose.export.quantize`); when they fail the check the
     fp32 directory is written without them and :class:`ExportError` is raised, unless ``int8_force``.
-    ``pose_solver`` (:mod:`mempose.runtime.pose_solver`) is recorded in the manifest: how the runtime
+    ``pose_solver`` (:mod:`mempose.geometry.pose_solver`) is recorded in the manifest: how the runtime
     turns the pose head's outputs into poses (the verification compares the graphs' outputs).
     """
     check_pose_solver(pose_solver)  # a usage error, before anything is read

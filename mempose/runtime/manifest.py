@@ -10,7 +10,7 @@ size of every file and the verification result. The category set is the config's
 ``nocs`` set), checked like the rest: a valid set whose names are ``categories``. The optional ``int8``
 section (``mempose-export --int8``) names int8 variants of some graphs (``encoder.int8.onnx``), hashed
 in ``files`` like every other file. The optional ``pose_solver`` (``mempose-export --pose-solver``,
-:mod:`mempose.runtime.pose_solver`) says how poses come out of the pose head; without it, the paper's
+:mod:`mempose.geometry.pose_solver`) says how poses come out of the pose head; without it, the paper's
 ``regression``.
 
 :func:`load_manifest` checks all of it before anything is run, so a directory that does not match its
@@ -343,7 +343,7 @@ MANIFEST_SCHEMA: Check = record(
     optional={"int8": record({"graphs": mapping(file_name(), keys=text(GRAPH_NAMES), nonempty=True),
                               "options": mapping(anything()), "accuracy": nullable(mapping(anything())),
                               "passed": nullable(boolean())}),
-              # mempose.runtime.pose_solver; absent (exports before it): the paper's regression
+              # mempose.geometry.pose_solver; absent (exports before it): the paper's regression
               "pose_solver": record({"name": text(POSE_SOLVERS), "max_residual": nullable(number(minimum=0))})},
     extra=True,
 )
@@ -501,7 +501,7 @@ class Manifest:
 
     @property
     def pose_solver(self) -> dict[str, Any]:
-        """``{"name", "max_residual"}``: how poses come out of the pose head (:mod:`mempose.runtime.pose_solver`;
+        """``{"name", "max_residual"}``: how poses come out of the pose head (:mod:`mempose.geometry.pose_solver`;
         ``mempose-export --pose-solver``); a manifest without the field: the paper's ``regression``."""
         return self.data.get("pose_solver", pose_solver_section(DEFAULT_POSE_SOLVER))
 
@@ -572,7 +572,7 @@ def build_manifest(config: Mapping[str, Any], graphs: Mapping[str, GraphSpec], m
         versions: package name -> version of what exported it.
         image_features: the tensor where the encoder's image backbone ends (None: not found), for
             backends that run the backbone in another precision.
-        pose_solver: :data:`~mempose.conventions.POSE_SOLVERS` (:mod:`mempose.runtime.pose_solver`).
+        pose_solver: :data:`~mempose.conventions.POSE_SOLVERS` (:mod:`mempose.geometry.pose_solver`).
     """
     return {
         "format": MANIFEST_FORMAT,

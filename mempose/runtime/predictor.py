@@ -43,9 +43,9 @@ from mempose.data.preprocess import (
     prepare_depth_regions,
     square_crop_box,
 )
+from mempose.geometry.pose_solver import check_pose_solver, solve_batch
 from mempose.memory_bank import MemoryBank, MemoryBankError
 from mempose.runtime.manifest import ManifestError
-from mempose.runtime.pose_solver import check_pose_solver, solve_batch
 from mempose.runtime.session import DEFAULT_MAX_BATCH, PoseSession
 
 __all__ = ["InstanceMask", "ObjectPose", "Predictor", "pose_matrices"]
@@ -73,7 +73,7 @@ class ObjectPose:
 
     ``R`` (3, 3), ``t`` (3,), ``size`` (3,) box extents, ``T`` (4, 4) rigid camera <- object,
     ``sRT`` (4, 4) the NOCS form (upper block ``|size| R``); ``pose_from``: where R and t come from,
-    ``"regression"`` or ``"umeyama"`` (the fit, :mod:`mempose.runtime.pose_solver`). They are None
+    ``"regression"`` or ``"umeyama"`` (the fit, :mod:`mempose.geometry.pose_solver`). They are None
     when ``status`` is ``"error"``; ``error`` then says why. ``timing_ms`` is the per-stage time of the call that posed it
     (shared by the objects of one call).
     """
@@ -125,7 +125,7 @@ class Predictor:
         seed: seeds the sampling generator and the memory update's noise.
         max_depth: the hole filling's depth limit in metres (default: the manifest's, AG-Pose's 3 m).
         allow_unverified: run a model directory whose export was not verified against torch.
-        pose_solver: how R and t come out of the pose head (:mod:`mempose.runtime.pose_solver`:
+        pose_solver: how R and t come out of the pose head (:mod:`mempose.geometry.pose_solver`:
             ``regression`` or ``umeyama``); None: the manifest's (``mempose-export --pose-solver``).
     """
 
