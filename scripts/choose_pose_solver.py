@@ -23,6 +23,7 @@ import numpy as np
 
 from mempose.cli_common import OneLineParser, UsageError, run_cli
 from mempose.data.frames import FrameError
+from mempose.data.pose_labels import label_similarity_transforms
 from mempose.eval.metrics import SymmetryRules, pose_errors, pose_symmetry_codes
 from mempose.geometry.pose_solver import solve_poses
 
@@ -59,14 +60,12 @@ def collect(model_dir: str, folder: str) -> list[dict]:
         if len(ok) != len(batch.rotation):  # an object failed after the graphs: rows no longer pair up
             print(f"choose_pose_solver.py: {folder} frame {index}: a non-finite pose, frame left out", file=sys.stderr)
             continue
+        gt = frame.gt
+        gt_rts = label_similarity_transforms(gt)
         for row, k in enumerate(ok):  # the batch holds the posed objects, in order
-            gt = frame.gt
-            rts = np.eye(4)
-            rts[:3, :3] = float(gt["scales"][k]) * np.asarray(gt["rotations"][k], dtype=np.float64)
-            rts[:3, 3] = np.asarray(gt["translations"][k], dtype=np.float64)
             category = frame.instances[k].category
             objects.append({
-                "category": category, "gt": rts,
+                "category": category, "gt": gt_rts[k],
                 "symmetry": pose_symmetry_codes(category, np.array([gt["handle_visibility"][k]]), rules),
                 **{key: getattr(batch, key)[row] for key in ("rotation", "translation", "size", "kpt_nocs",
                                                              "keypoints")}})

@@ -17,6 +17,8 @@ from mempose.categories import load_category_set
 from mempose.conventions import NOCS_CATEGORIES
 from mempose.data import synth, user_meshes
 from mempose.data.nocs_layout import find_nocs_frames, read_nocs_coord, read_nocs_frame
+from mempose.data.pose_labels import label_similarity_transforms
+from mempose.data.segmentation import gt_from_segmentation
 
 SET = {"name": "kitchen", "version": 1,
        "categories": [{"name": "bracket", "class_id": 1}, {"name": "jar", "class_id": 2, "symmetry": "y"}]}
@@ -111,6 +113,11 @@ def test_pose_labels_match_depth_and_coord_maps(clean_frames, library):
         k = frame.intrinsics
         gt = frame.gt
         assert set(gt["class_ids"].tolist()) <= {1, 2}
+        gt_rts = label_similarity_transforms(gt)  # the evaluator's gt_RTs: scale back out as cbrt(det)
+        np.testing.assert_allclose(np.cbrt(np.linalg.det(gt_rts[:, :3, :3])), gt["scales"], rtol=1e-6)
+        rebuilt = gt_from_segmentation({"gt_RTs": gt_rts, "gt_class_ids": gt["class_ids"]})
+        np.testing.assert_allclose(rebuilt["rotations"], gt["rotations"], atol=1e-6)
+        np.testing.assert_allclose(rebuilt["translations"], gt["translations"], atol=1e-6)
         for index, instance in enumerate(frame.instances):
             assert instance.category == ("bracket" if gt["class_ids"][index] == 1 else "jar")
             sizes = BRACKET_SIZES if instance.category == "bracket" else JAR_SIZES
@@ -128,6 +135,7 @@ def test_pose_labels_match_depth_and_coord_maps(clean_frames, library):
             rotation = gt["rotations"][index].astype(np.float64)
             scale = float(gt["scales"][index])
             claimed = scale * nocs @ rotation.T + gt["translations"][index]
+            np.testing.assert_allclose(nocs @ gt_rts[index, :3, :3].T + gt_rts[index, :3, 3], claimed, atol=1e-6)
             error_mm = 1000 * np.linalg.norm(claimed - measured, axis=1)
             # The files' quantisation is the whole error: depth in whole mm (half a mm along the ray) and
             # the coord map in steps of 1/255 of the unit box (half a step per axis); 0.02 mm for float32.

@@ -1,4 +1,5 @@
-"""Checked reading of the pose annotations of the HouseCat6D and Wild6D readers (NumPy only).
+"""Checked reading of the pose annotations of the HouseCat6D and Wild6D readers, and the label schema's
+poses as similarity transforms (NumPy only).
 
 Both datasets store metric poses as a rotation, a translation and the metric box extents. The readers
 turn them into mempose's ``_label.pkl`` schema (``docs/data_formats.md``, NOCS layout):
@@ -21,7 +22,7 @@ import numpy as np
 
 from mempose.data.frames import FrameError
 
-__all__ = ["ROTATION_TOLERANCE", "label_array", "metric_box_to_label", "proper_rotations"]
+__all__ = ["ROTATION_TOLERANCE", "label_array", "label_similarity_transforms", "metric_box_to_label", "proper_rotations"]
 
 # A stored rotation is a float32/float64 round trip of an orthonormal matrix: 1e-3 is far above
 # rounding and far below any real mistake (a scaled or sheared matrix).
@@ -77,3 +78,15 @@ def metric_box_to_label(extents: np.ndarray, path: Path, key: str) -> tuple[np.n
         raise FrameError(f"{path}: {key}[{int(bad[0])}] = {extents[bad[0]].tolist()}: box extents must be positive")
     scales = np.linalg.norm(extents, axis=-1)
     return scales.astype(np.float32), (extents / scales[:, None]).astype(np.float32)
+
+
+def label_similarity_transforms(label: dict[str, Any]) -> np.ndarray:
+    """(K, 4, 4) float64 ``[[scales[i] * rotations[i], translations[i]], [0, 0, 0, 1]]`` of a label in the
+    ``_label.pkl`` schema: the ``gt_RTs`` the NOCS evaluator reads (it takes the scale back out as
+    ``cbrt(det(sR))``)."""
+    rotations = np.asarray(label["rotations"], dtype=np.float64).reshape(-1, 3, 3)
+    scales = np.asarray(label["scales"], dtype=np.float64).reshape(-1)
+    rts = np.tile(np.eye(4), (len(scales), 1, 1))
+    rts[:, :3, :3] = rotations * scales[:, None, None]
+    rts[:, :3, 3] = np.asarray(label["translations"], dtype=np.float64).reshape(-1, 3)
+    return rts

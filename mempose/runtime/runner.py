@@ -51,6 +51,7 @@ from mempose.data.frames import (
     read_nocs_frame,
     read_simple_frame,
 )
+from mempose.data.pose_labels import label_similarity_transforms
 from mempose.data.segmentation import find_segmentation_results
 from mempose.runtime.outputs import (
     POSES_FILE,
@@ -243,17 +244,13 @@ def results_record(frame: Frame, objects: list[dict], category_set: CategorySet 
     record: dict[str, Any] = {"image_path": frame.path}
     gt = frame.gt
     if gt is not None:
-        rotations = np.asarray(gt["rotations"], dtype=np.float64)
-        scales = np.asarray(gt["scales"], dtype=np.float64).reshape(-1)
-        rts = np.tile(np.eye(4), (len(scales), 1, 1))
-        rts[:, :3, :3] = rotations * scales[:, None, None]
-        rts[:, :3, 3] = np.asarray(gt["translations"], dtype=np.float64)
+        rts = label_similarity_transforms(gt)
         record.update(
             gt_class_ids=np.asarray(gt["class_ids"], dtype=np.int32),
             gt_bboxes=np.asarray(gt["bboxes"], dtype=np.int32).reshape(-1, 4),
             gt_RTs=rts,
             gt_scales=np.asarray(gt["sizes"], dtype=np.float64).reshape(-1, 3),
-            gt_handle_visibility=np.asarray(gt.get("handle_visibility", np.ones(len(scales))), dtype=np.int32),
+            gt_handle_visibility=np.asarray(gt.get("handle_visibility", np.ones(len(rts))), dtype=np.int32),
         )
     sizes = np.array([o["size"] for o in ok], dtype=np.float64).reshape(-1, 3)
     record.update(

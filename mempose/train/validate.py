@@ -22,6 +22,7 @@ import torch
 
 from mempose.categories import CategorySet
 from mempose.data.frames import FrameError
+from mempose.data.pose_labels import label_similarity_transforms
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.eval.metrics import SymmetryRules, pose_errors, pose_symmetry_codes
 from mempose.geometry.fps import fps_index_chain
@@ -64,6 +65,7 @@ def load_heldout(roots: Sequence[str | os.PathLike], categories: CategorySet, nu
         if frame.gt is None:
             continue
         depth = prepare_depth(frame.depth_m, fill_holes=reader.fill_holes)
+        frame_rts = label_similarity_transforms(frame.gt)
         for k, instance in enumerate(frame.instances):
             rng = np.random.default_rng((seed, frame_index, k))
             try:
@@ -73,14 +75,11 @@ def load_heldout(roots: Sequence[str | os.PathLike], categories: CategorySet, nu
             except InstanceError:
                 continue
             gt = frame.gt
-            rts = np.eye(4)
-            rts[:3, :3] = float(gt["scales"][k]) * np.asarray(gt["rotations"][k], dtype=np.float64)
-            rts[:3, 3] = np.asarray(gt["translations"][k], dtype=np.float64)
             columns["rgb"].append(inputs["rgb"])
             columns["points"].append(inputs["points"])
             columns["choose_idx"].append(inputs["choose_idx"])
             columns["category"].append(reader.categories.index(instance.category))
-            columns["gt_rts"].append(rts)
+            columns["gt_rts"].append(frame_rts[k])
             columns["symmetry"].append(int(pose_symmetry_codes(instance.category,
                                                                np.array([gt["handle_visibility"][k]]), rules)[0]))
     if not columns["category"]:
