@@ -1,6 +1,7 @@
-# Sourced by train_next_model.sh and train_third_cycle.sh: the settings, run names and mempose-train
-# flags their runs share, in one place. SEED, MEMORY (0: buffer length 0), THREADS and OUT_DIR come
-# from the environment; RUN_SUFFIX names the run (_nomem, _s<seed>) in both stages.
+# Sourced by train_next_model.sh, train_third_cycle.sh and train_fourth_cycle.sh: the settings, run
+# names and mempose-train flags their runs share, in one place. SEED, MEMORY (0: buffer length 0),
+# THREADS and OUT_DIR come from the environment; RUN_SUFFIX names the run (_nomem, _s<seed>) in every
+# stage.
 BIN=.venv/bin
 D=out/data
 SEED=${SEED:-0}
