@@ -21,3 +21,36 @@ recipe_train() {  # NAME [mempose-train flags: --data, --iters, ...]: resume (or
       --val-data "$D/heldout" --val-every 200 --out "$OUT_DIR/$name.pt" --log "$OUT_DIR/$name.train.log.jsonl" \
       --no-progress --resume "$@"
 }
+
+checkpoint_iterations() {  # PATH: the iteration count a checkpoint holds (0 when there is none yet)
+  [ -f "$1" ] || { echo 0; return; }
+  "$BIN/python" -c "import sys; from mempose.model.checkpoint import read_checkpoint
+print(int(read_checkpoint(sys.argv[1])['train_meta']['iterations']))" "$1"
+}
+
+start_cycle() {  # PROG ORDINAL SOURCE START PREVIOUS_STAGE NAME: a later triangular2 cycle's first file
+  # OUT_DIR/NAME.pt, copied once from SOURCE at exactly START iterations. Where SOURCE is short of START,
+  # PREVIOUS_STAGE (a script, same variables, ITERS=START) finishes it first; a SOURCE elsewhere in the
+  # schedule is refused (exit 2). SOURCE itself is never written here.
+  local prog=$1 ordinal=$2 source=$3 start=$4 previous=$5 name=$6 held
+  [ ! -f "$OUT_DIR/$name.pt" ] || return 0
+  if [ "$(checkpoint_iterations "$source")" -lt "$start" ]; then
+    ITERS=$start SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR "$previous"
+  fi
+  held=$(checkpoint_iterations "$source")
+  if [ "$held" != "$start" ]; then  # e.g. a source trained past START with ITERS: another schedule position
+    echo "$prog: $source holds $held iterations; the $ordinal cycle starts from $start" >&2
+    exit 2
+  fi
+  cp "$source" "$OUT_DIR/$name.pt.partial"  # a copy cut short never passes for the start of the cycle
+  mv "$OUT_DIR/$name.pt.partial" "$OUT_DIR/$name.pt"
+}
+
+train_cycle() {  # NAME END TITLE: --resume OUT_DIR/NAME.pt to END on the wide data (no --schedule-iters:
+  # the saved scheduler goes on into its next cycle), then draw its learning curve
+  local name=$1 end=$2 title=$3
+  scripts/next_model_data.sh train heldout wide
+  recipe_train "$name" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "$end"
+  "$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$name.train.log.jsonl" models/tiny_700.train.log.jsonl \
+      -o "$OUT_DIR/$name.curve.png" --overwrite --title "$title"
+}

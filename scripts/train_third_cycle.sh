@@ -18,28 +18,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/next_model_run.sh
-SOURCE=$OUT_DIR/tiny_next$RUN_SUFFIX.pt
 NAME=tiny_c3$RUN_SUFFIX
-iterations() {  # the iteration count a checkpoint holds (0 when there is none yet)
-  [ -f "$1" ] || { echo 0; return; }
-  "$BIN/python" -c "import sys; from mempose.model.checkpoint import read_checkpoint
-print(int(read_checkpoint(sys.argv[1])['train_meta']['iterations']))" "$1"
-}
-if [ ! -f "$OUT_DIR/$NAME.pt" ]; then
-  if [ "$(iterations "$SOURCE")" -lt 4000 ]; then  # (at 4000 it would only redraw the source's curve)
-    # ITERS here is the third cycle's end, not the source's
-    ITERS=4000 SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR scripts/train_next_model.sh
-  fi
-  held=$(iterations "$SOURCE")
-  if [ "$held" != 4000 ]; then  # e.g. a source trained past 4000 with ITERS: another schedule position
-    echo "train_third_cycle.sh: $SOURCE holds $held iterations; the third cycle starts from 4000" >&2
-    exit 2
-  fi
-  cp "$SOURCE" "$OUT_DIR/$NAME.pt.partial"  # a copy cut short never passes for the start of the cycle
-  mv "$OUT_DIR/$NAME.pt.partial" "$OUT_DIR/$NAME.pt"
-fi
-scripts/next_model_data.sh train heldout wide
-# no --schedule-iters: the saved scheduler goes on into its third cycle
-recipe_train "$NAME" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "${ITERS:-6000}"
-"$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$NAME.train.log.jsonl" models/tiny_700.train.log.jsonl \
-    -o "$OUT_DIR/$NAME.curve.png" --overwrite --title "tiny: $NAME (third cycle on 256 instances per class)"
+start_cycle train_third_cycle.sh third "$OUT_DIR/tiny_next$RUN_SUFFIX.pt" 4000 scripts/train_next_model.sh "$NAME"
+train_cycle "$NAME" "${ITERS:-6000}" "tiny: $NAME (third cycle on 256 instances per class)"

@@ -107,41 +107,29 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
 
 
 
-def test_third_cycle_refuses_a_source_that_is_not_at_4000_and_writes_nothing(tmp_path):
-    """A source trained past 4000 sits elsewhere in the schedule: refused (exit 2, one line) before any copy."""
+@pytest.mark.parametrize(("script", "source", "start", "held", "expected"), [
+    ("train_third_cycle.sh", "tiny_next.pt", 4000, 4400, "holds 4400 iterations; the third cycle starts from 4000"),
+    ("train_fourth_cycle.sh", "tiny_c3.pt", 6000, 6400, "holds 6400 iterations; the fourth cycle starts from 6000"),
+])
+def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_nothing(tmp_path, script, source, start,
+                                                                                      held, expected):
+    """A source trained past the cycle's start sits elsewhere in the schedule: refused (exit 2, one line) before
+    any copy."""
     import torch
 
     from mempose.model.checkpoint import read_checkpoint
 
-    payload = read_checkpoint(ROOT / "models" / "tiny_next.pt")
-    payload["train_meta"] = {**payload["train_meta"], "iterations": 4400}
+    payload = read_checkpoint(ROOT / "models" / source)
+    assert payload["train_meta"]["iterations"] == start  # the committed source is at the cycle's start
+    payload["train_meta"] = {**payload["train_meta"], "iterations": held}
     models = tmp_path / "models"
     models.mkdir()
-    torch.save(payload, models / "tiny_next.pt")
-    done = subprocess.run(["bash", str(ROOT / "scripts" / "train_third_cycle.sh")], capture_output=True, text=True,
+    torch.save(payload, models / source)
+    done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True,
                           timeout=120, env={**os.environ, "OUT_DIR": str(models)})
-    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
-        f"train_third_cycle.sh: {models / 'tiny_next.pt'} holds 4400 iterations; the third cycle starts from 4000"]
-    assert sorted(p.name for p in models.iterdir()) == ["tiny_next.pt"]
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [f"{script}: {models / source} {expected}"]
+    assert sorted(p.name for p in models.iterdir()) == [source]
 
-
-def test_fourth_cycle_refuses_a_source_that_is_not_at_6000_and_writes_nothing(tmp_path):
-    """The fourth cycle starts from the third's end only: a source at 6400 is refused before any copy."""
-    import torch
-
-    from mempose.model.checkpoint import read_checkpoint
-
-    payload = read_checkpoint(ROOT / "models" / "tiny_c3.pt")
-    assert payload["train_meta"]["iterations"] == 6000  # the shipped third cycle
-    payload["train_meta"] = {**payload["train_meta"], "iterations": 6400}
-    models = tmp_path / "models"
-    models.mkdir()
-    torch.save(payload, models / "tiny_c3.pt")
-    done = subprocess.run(["bash", str(ROOT / "scripts" / "train_fourth_cycle.sh")], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "OUT_DIR": str(models)})
-    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
-        f"train_fourth_cycle.sh: {models / 'tiny_c3.pt'} holds 6400 iterations; the fourth cycle starts from 6000"]
-    assert sorted(p.name for p in models.iterdir()) == ["tiny_c3.pt"]
 
 def _rotation(axis: str, degrees: float):
     import numpy as np
