@@ -1,7 +1,8 @@
 # Sourced by train_next_model.sh, train_third_cycle.sh and train_fourth_cycle.sh: the settings, run
 # names and mempose-train flags their runs share, in one place. SEED, MEMORY (0: buffer length 0),
 # THREADS and OUT_DIR come from the environment; RUN_SUFFIX names the run (_nomem, _s<seed>) in every
-# stage.
+# stage. LOSS_WEIGHTS ("nocs=6 pose=0.5": mempose-train --loss-weight) changes the loss balance of a later
+# cycle only, from its first iteration on; WEIGHTS_SUFFIX names that cycle's file (_nocs6_pose0.5).
 BIN=.venv/bin
 D=out/data
 SEED=${SEED:-0}
@@ -12,6 +13,17 @@ RUN_SUFFIX=
 MEMORY_ARGS=()
 if [ "$MEMORY" = 0 ]; then RUN_SUFFIX+=_nomem; MEMORY_ARGS=(--memory-length 0); fi
 if [ "$SEED" != 0 ]; then RUN_SUFFIX+=_s$SEED; fi
+LOSS_WEIGHTS=${LOSS_WEIGHTS:-}
+WEIGHTS_SUFFIX=
+WEIGHT_ARGS=()
+for weight in $LOSS_WEIGHTS; do
+  if ! [[ $weight =~ ^[a-z]+=[0-9]+(\.[0-9]+)?$ ]]; then  # before any copy: it names a file
+    echo "$(basename "$0"): LOSS_WEIGHTS item '$weight' is not NAME=NUMBER (e.g. nocs=6)" >&2
+    exit 2
+  fi
+  WEIGHTS_SUFFIX+=_${weight/=/}
+  WEIGHT_ARGS+=(--loss-weight "$weight")
+done
 
 recipe_train() {  # NAME [mempose-train flags: --data, --iters, ...]: resume (or start) OUT_DIR/NAME.pt
   local name=$1
@@ -35,7 +47,7 @@ start_cycle() {  # PROG ORDINAL SOURCE START PREVIOUS_STAGE NAME: a later triang
   local prog=$1 ordinal=$2 source=$3 start=$4 previous=$5 name=$6 held
   [ ! -f "$OUT_DIR/$name.pt" ] || return 0
   if [ "$(checkpoint_iterations "$source")" -lt "$start" ]; then
-    ITERS=$start SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR "$previous"
+    ITERS=$start SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR LOSS_WEIGHTS= "$previous"
   fi
   held=$(checkpoint_iterations "$source")
   if [ "$held" != "$start" ]; then  # e.g. a source trained past START with ITERS: another schedule position
@@ -47,10 +59,11 @@ start_cycle() {  # PROG ORDINAL SOURCE START PREVIOUS_STAGE NAME: a later triang
 }
 
 train_cycle() {  # NAME END TITLE: --resume OUT_DIR/NAME.pt to END on the wide data (no --schedule-iters:
-  # the saved scheduler goes on into its next cycle), then draw its learning curve
+  # the saved scheduler goes on into its next cycle), with LOSS_WEIGHTS, then draw its learning curve
   local name=$1 end=$2 title=$3
   scripts/next_model_data.sh train heldout wide
-  recipe_train "$name" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "$end"
+  recipe_train "$name" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "$end" \
+      "${WEIGHT_ARGS[@]}"
   "$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$name.train.log.jsonl" models/tiny_700.train.log.jsonl \
       -o "$OUT_DIR/$name.curve.png" --overwrite --title "$title"
 }

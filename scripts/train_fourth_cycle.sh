@@ -8,6 +8,7 @@
 #   scripts/train_fourth_cycle.sh                   models/tiny_c4.pt          from models/tiny_c3.pt
 #   MEMORY=0 scripts/train_fourth_cycle.sh          models/tiny_c4_nomem.pt    from models/tiny_c3_nomem.pt
 #   SEED=1 ... / MEMORY=0 SEED=1 ...                as train_next_model.sh
+#   LOSS_WEIGHTS="nocs=6" scripts/train_fourth_cycle.sh   models/tiny_c4_nocs6.pt    from models/tiny_c3.pt, nocs weight 6 from 6000 on
 #
 # The third cycle is finished first where it is not (train_third_cycle.sh, same variables), then copied
 # once to the fourth cycle's file, which --resume continues with its optimizer, scheduler and RNG state
@@ -16,6 +17,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/next_model_run.sh
-NAME=tiny_c4$RUN_SUFFIX
+NAME=tiny_c4$RUN_SUFFIX$WEIGHTS_SUFFIX
 start_cycle train_fourth_cycle.sh fourth "$OUT_DIR/tiny_c3$RUN_SUFFIX.pt" 6000 scripts/train_third_cycle.sh "$NAME"
 train_cycle "$NAME" "${ITERS:-8000}" "tiny: $NAME (fourth cycle on 256 instances per class)"

@@ -25,6 +25,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/next_model_run.sh
+if [ -n "$LOSS_WEIGHTS" ]; then
+  echo "train_next_model.sh: LOSS_WEIGHTS changes a later cycle (train_third_cycle.sh, train_fourth_cycle.sh)" >&2
+  exit 2
+fi
 NAME=tiny_next$RUN_SUFFIX
 mkdir -p "$OUT_DIR"
 scripts/next_model_data.sh

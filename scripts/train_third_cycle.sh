@@ -9,6 +9,7 @@
 #   scripts/train_third_cycle.sh                    models/tiny_c3.pt          from models/tiny_next.pt
 #   MEMORY=0 scripts/train_third_cycle.sh           models/tiny_c3_nomem.pt    from models/tiny_next_nomem.pt
 #   SEED=1 ... / MEMORY=0 SEED=1 ...                as train_next_model.sh
+#   LOSS_WEIGHTS="nocs=6" scripts/train_third_cycle.sh   models/tiny_c3_nocs6.pt    from models/tiny_next.pt, nocs weight 6 from 4000 on
 #
 # The 4000-iteration run is finished first where it is not (train_next_model.sh, same variables), then
 # copied once to the third cycle's file, which --resume continues from there with its optimizer,
@@ -18,6 +19,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/next_model_run.sh
-NAME=tiny_c3$RUN_SUFFIX
+NAME=tiny_c3$RUN_SUFFIX$WEIGHTS_SUFFIX
 start_cycle train_third_cycle.sh third "$OUT_DIR/tiny_next$RUN_SUFFIX.pt" 4000 scripts/train_next_model.sh "$NAME"
 train_cycle "$NAME" "${ITERS:-6000}" "tiny: $NAME (third cycle on 256 instances per class)"

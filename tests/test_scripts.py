@@ -131,6 +131,23 @@ def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_not
     assert sorted(p.name for p in models.iterdir()) == [source]
 
 
+@pytest.mark.parametrize(("script", "weights", "expected"), [
+    ("train_fourth_cycle.sh", "nocs=6 rec=1/..", "train_fourth_cycle.sh: LOSS_WEIGHTS item 'rec=1/..' is not NAME=NUMBER"),
+    ("train_third_cycle.sh", "nocs", "train_third_cycle.sh: LOSS_WEIGHTS item 'nocs' is not NAME=NUMBER"),
+    ("train_next_model.sh", "nocs=6", "train_next_model.sh: LOSS_WEIGHTS changes a later cycle"),
+])
+def test_loss_weights_of_a_cycle_are_checked_before_any_file_is_named_or_written(tmp_path, script, weights, expected):
+    """LOSS_WEIGHTS names the cycle's file, so a malformed item is refused before anything is copied; the
+    first stage has the recipe's weights (a variant is a later cycle)."""
+    models = tmp_path / "models"
+    models.mkdir()
+    done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OUT_DIR": str(models), "LOSS_WEIGHTS": weights})
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+    assert done.stderr.startswith(expected), done.stderr
+    assert list(models.iterdir()) == []
+
+
 def _rotation(axis: str, degrees: float):
     import numpy as np
 

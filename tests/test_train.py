@@ -12,6 +12,8 @@ import torch.multiprocessing as mp
 
 from mempose.data.synth import main as synth_main
 from mempose.model.checkpoint import read_checkpoint
+from mempose.model.config import get_preset
+from mempose.model.losses import LOSS_TERMS
 from mempose.model.network import MemPose
 from mempose.train.cli import main as train_main
 from mempose.train.dataset import NocsTrainDataset
@@ -65,6 +67,36 @@ def test_resume_continues_bit_for_bit(tmp_path, synth_root):
     for key, value in a["state_dict"].items():
         assert torch.equal(value, b["state_dict"][key]), key
     assert a["extra"]["history"] == b["extra"]["history"]
+
+
+def test_loss_weights_change_on_resume_from_that_iteration_and_stay(tmp_path, synth_root):
+    """A later cycle with another loss balance: ``--loss-weight`` on a resume applies from the saved
+    iteration on (each logged total is the sum of that iteration's terms with the weights in force), is
+    recorded once in the history and saved in the config, and a resume without the flag keeps it."""
+    new_weights = {"nocs": 6.0, "pose": 0.5}
+    changed = tmp_path / "changed.pt"
+    train(settings(changed, synth_root, iters=3))
+    summary = train(settings(changed, synth_root, iters=6, resume=True, loss_weights=new_weights))
+    preset = get_preset("tiny").loss_weights
+    assert preset["nocs"] != 6.0 and preset["pose"] != 0.5
+    saved = {**preset, **new_weights}
+    assert MemPose.from_checkpoint(changed).config.loss_weights == saved
+    history = summary["history"]
+    assert [r for r in history if "loss_weights" in r] == [{"iter": 3, "loss_weights": saved}]
+    for record in (r for r in history if "total" in r):
+        weights = preset if record["iter"] <= 3 else saved
+        expected = sum(weights[name] * record[name] for name in LOSS_TERMS)
+        assert record["total"] == pytest.approx(expected, rel=1e-5), record
+    # 3 -> 4 with the flag, 4 -> 6 without it: the same run to the bit, the change recorded once
+    stepped = tmp_path / "stepped.pt"
+    train(settings(stepped, synth_root, iters=3))
+    train(settings(stepped, synth_root, iters=4, resume=True, loss_weights=new_weights))
+    train(settings(stepped, synth_root, iters=6, resume=True))
+    a, b = read_checkpoint(changed), read_checkpoint(stepped)
+    assert a["config"] == b["config"] and a["extra"]["history"] == b["extra"]["history"]
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    assert a["train_meta"]["last_loss"]["iter"] == 6
 
 
 def test_cli_trains_and_reports_usage_errors(tmp_path, synth_root, capsys):

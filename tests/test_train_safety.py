@@ -118,6 +118,11 @@ def test_resume_with_no_checkpoint_yet_starts_fresh(synth_root, tmp_path):
     (["--threads", "0"], "argument --threads: a thread count must be a whole number of at least 1"),
     (["--max-lr", "nan"], "--max-lr must be a positive number"),
     (["--data", "missing_folder"], "missing_folder: --data folder not found"),
+    (["--loss-weight", "nocs"], "argument --loss-weight: 'nocs': expected NAME=VALUE"),
+    (["--loss-weight", "nocs=heavy"], "argument --loss-weight: 'nocs=heavy': expected NAME=VALUE"),
+    (["--loss-weight", "shape=1"], "--loss-weight shape: not a loss term; choose from pose, div, ocd"),
+    (["--loss-weight", "nocs=-1"], "--loss-weight nocs=-1.0: a weight must be a finite number of 0 or more"),
+    (["--loss-weight", "nocs=inf"], "--loss-weight nocs=inf: a weight must be a finite number of 0 or more"),
 ])
 def test_bad_settings_are_refused_before_any_work(synth_root, tmp_path, monkeypatch, capsys, change, reason):
     monkeypatch.chdir(tmp_path)

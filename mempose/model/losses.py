@@ -245,6 +245,10 @@ def point_outlier_mask(
     return nearest < threshold
 
 
+# the weighted terms of MemPoseLoss, by the names of its weights (MemPoseConfig.loss_weights' keys)
+LOSS_TERMS = ("pose", "div", "ocd", "rec", "nocs", "delta")
+
+
 class MemPoseLoss(nn.Module):
     """Weighted sum of the MemPose training losses.
 
@@ -282,7 +286,7 @@ class MemPoseLoss(nn.Module):
         ocd_uses_mask: bool = True,
     ) -> None:
         super().__init__()
-        self.weights = {"pose": pose, "div": div, "ocd": ocd, "rec": rec, "nocs": nocs, "delta": delta}
+        self.weights = dict(zip(LOSS_TERMS, (pose, div, ocd, rec, nocs, delta)))
         self.div_threshold = div_threshold
         self.nocs_beta = nocs_beta
         self.ocd_uses_mask = ocd_uses_mask

@@ -28,6 +28,17 @@ from mempose.train.trainer import TrainSettings, train
 PROG = "mempose-train"
 
 
+def loss_weight_arg(text: str) -> tuple[str, float]:
+    """``NAME=VALUE`` of ``--loss-weight`` (the name and range are checked by the trainer)."""
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE, e.g. nocs=6") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     """mempose-train's flags; their defaults are :class:`TrainSettings`' (one place)."""
     defaults = TrainSettings(data=[], out="")
@@ -58,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "stop part-way through a longer schedule, e.g. at the end of its first cycle)")
     parser.add_argument("--cycles", type=int, default=defaults.cycles,
                         help="triangular2 learning-rate cycles over the run")
+    parser.add_argument("--loss-weight", type=loss_weight_arg, action="append", default=[], metavar="NAME=VALUE",
+                        help="override one loss weight (repeatable; pose, div, ocd, rec, nocs, delta); saved in "
+                             "the checkpoint, kept by --resume; with --resume a changed weight applies from the "
+                             "checkpoint's iteration on and is recorded in the history")
     parser.add_argument("--memory-length", type=int, default=None,
                         help="override the preset's memory length L (0 = the no-memory baseline)")
     parser.add_argument("--categories", default=None, metavar="NAME|FILE",
@@ -93,7 +108,8 @@ def _main(argv: list[str] | None) -> int:
         save_every=args.save_every, log_every=args.log_every, resume=args.resume, overwrite=args.overwrite,
         memory_length=args.memory_length, categories=args.categories, device=args.device, threads=args.threads,
         progress=progress_enabled(args), quiet=args.quiet, log=args.log, val_data=args.val_data,
-        val_every=args.val_every, depth_cache_mb=args.depth_cache_mb, extra_meta={"command": " ".join(sys.argv)},
+        val_every=args.val_every, depth_cache_mb=args.depth_cache_mb, loss_weights=dict(args.loss_weight),
+        extra_meta={"command": " ".join(sys.argv)},
     )
     try:
         summary = train(settings)

@@ -20,6 +20,13 @@ start over it; only a MemPose checkpoint is replaced). ``--resume`` needs a memp
 cycles: the saved scheduler and batch order would silently override or break the new ones); ``--iters``
 may grow. ``--resume`` without an existing ``--out`` starts from the beginning.
 
+Loss weights (``--loss-weight NAME=VALUE``, :attr:`TrainSettings.loss_weights`) are training settings,
+not part of the network: they override the preset's (or the ``--init`` / resumed checkpoint's) weights
+by name, are saved in the checkpoint's config, and a ``--resume`` without the flag keeps the saved ones.
+A resumed run that changes them (a later cycle with another loss balance) goes on from its iteration
+with the new weights and writes a history record ``{"iter": N, "loss_weights": {...}}``, so the log
+says where the balance changed.
+
 Multi-GPU: run under ``torchrun``; rank r takes the r-th slice of every global batch, gradients are
 averaged by DDP, and the memory entries of all ranks are gathered (in rank order) before the update,
 which every rank applies with the same noise, so the banks stay identical on every rank.
@@ -47,7 +54,7 @@ from mempose.errors import MemPoseError
 from mempose.geometry.fps import fps_index_chain
 from mempose.model.checkpoint import CheckpointError, atomic_torch_save, check_replaceable, read_checkpoint
 from mempose.model.config import MemPoseConfig, get_preset
-from mempose.model.losses import MemPoseLoss
+from mempose.model.losses import LOSS_TERMS, MemPoseLoss
 from mempose.model.network import MemPose, random_point_augmentation
 
 TARGET_KEYS = ("rotation", "translation", "size", "points", "point_mask")
@@ -87,6 +94,7 @@ class TrainSettings:
     val_data: list[str] = field(default_factory=list)  # held-out roots for the learning curve
     val_every: int = 100  # held-out metrics every this many iterations (a multiple of log_every)
     depth_cache_mb: int = 2048  # hole-filled depth kept in memory (bounded; 0 = none)
+    loss_weights: dict[str, float] = field(default_factory=dict)  # overrides by term (module doc)
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -177,6 +185,11 @@ def check_settings(settings: TrainSettings) -> dict[str, Any] | None:
         raise TrainUsageError(f"--depth-cache-mb must be 0 or more, not {settings.depth_cache_mb}")
     if settings.memory_length is not None and settings.memory_length < 0:
         raise TrainUsageError(f"--memory-length must be 0 or more, not {settings.memory_length}")
+    for name, value in settings.loss_weights.items():
+        if name not in LOSS_TERMS:
+            raise TrainUsageError(f"--loss-weight {name}: not a loss term; choose from {', '.join(LOSS_TERMS)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise TrainUsageError(f"--loss-weight {name}={value!r}: a weight must be a finite number of 0 or more")
     if not settings.data:
         raise TrainUsageError("no --data folder given")
     for folder in settings.data:
@@ -254,8 +267,9 @@ def check_resumable(payload: dict[str, Any], path: Path, config: MemPoseConfig, 
     meta = payload.get("train_meta")
     if not isinstance(meta, dict) or not isinstance(meta.get("iterations"), int):
         raise TrainUsageError(f"{path}: --resume needs the iteration count of a mempose-train checkpoint")
-    saved_config = checkpoint_config(payload, path).to_dict()
-    wanted = config.to_dict()
+    saved = checkpoint_config(payload, path)
+    saved_config = saved.to_dict()
+    wanted = config.replace(loss_weights=saved.loss_weights).to_dict()  # training settings, not the network
     if saved_config != wanted:
         differing = sorted(key for key in wanted if saved_config.get(key) != wanted[key])
         key = "preset" if "preset" in differing else differing[0]
@@ -313,6 +327,14 @@ def check_log_path(log: str, settings: TrainSettings) -> None:
         raise TrainUsageError(f"{log}: is not a mempose-train loss log, so it is not replaced; choose another --log")
 
 
+def apply_loss_weights(model: MemPose, base: dict[str, float], overrides: dict[str, float]) -> dict[str, float]:
+    """Give ``model.config`` the weights ``base`` with ``overrides`` by name (the saved config then carries
+    them); returns them."""
+    weights = {**base, **{name: float(value) for name, value in overrides.items()}}
+    model.config = model.config.replace(loss_weights=weights)
+    return weights
+
+
 def build_model(settings: TrainSettings) -> MemPose:
     if settings.init:
         model = MemPose.from_checkpoint(settings.init)
@@ -352,8 +374,7 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=settings.base_lr, weight_decay=0.0)
     scheduler = make_scheduler(optimizer, settings)
-    weights = model.config.loss_weights
-    criterion = MemPoseLoss(**weights)
+    start_weights = dict(model.config.loss_weights)  # the preset's or the --init checkpoint's
     aug_gen = torch.Generator().manual_seed(settings.seed * 1000 + 1)
     mem_gen = torch.Generator().manual_seed(settings.seed * 1000 + 2)  # same on every rank
     history: list[dict[str, float | None]] = []
@@ -375,9 +396,12 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         history = json.loads(extra["history"])
         running = json.loads(extra.get("running", "{}"))  # a log window the save cut in two
         start_iter = int(payload["train_meta"]["iterations"])
+        start_weights = checkpoint_config(payload, out_path).loss_weights
         if rank == 0:
             if not settings.quiet:
                 print(f"resuming {out_path} at iteration {start_iter}")
+    weights = apply_loss_weights(model, start_weights, settings.loss_weights)
+    criterion = MemPoseLoss(**weights)
 
     net: torch.nn.Module = model
     if world > 1:
@@ -403,7 +427,7 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
             "settings": json.dumps({k: v for k, v in asdict(settings).items() if k != "extra_meta"}),
             "world_size": world,
             "torch_version": str(torch.__version__),
-            "last_loss": history[-1] if history else None,
+            "last_loss": next((r for r in reversed(history) if "total" in r), None),
             **settings.extra_meta,
         }
         atomic_torch_save(model.checkpoint_dict(train_meta=meta, extra=extra), out_path)
@@ -435,6 +459,12 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
             return {}
         return heldout_metrics(predict_heldout(model, heldout, device), heldout)
 
+    if start_iter < settings.iters and weights != start_weights:
+        if rank == 0 and not settings.quiet:
+            print(f"loss weights from iteration {start_iter} on: " + ", ".join(
+                f"{name} {start_weights.get(name)} -> {value}" for name, value in weights.items()
+                if start_weights.get(name) != value))
+        add_record({"iter": start_iter, "loss_weights": weights})
     if start_iter == 0 and heldout is not None:
         add_record({"iter": 0, **validate(0)})
     progress = None
