@@ -5,8 +5,10 @@
         "frozen=out/a/frozen_s0.json,out/a/frozen_s1.json" "updating=out/a/update_s0.json"
 
 Each argument is ``LABEL=FILE[,FILE...]``, one file per seed. A row gives the mean over its seeds of
-every NOCS metric (AP in %) and, with two or more seeds, the seeds' min-max under it; the last column
-is the lowest class's 10deg5cm (the issue's "every class at least 25"). Only JSON is read, capped in
+every NOCS metric (AP in %) and, with two or more seeds, the seeds' min-max under it; then the recall
+within 10deg5cm (``pose_recall``: the share of objects, which unlike the AP does not depend on how tied
+scores are ordered; "-" where a file has none), and last the lowest class's 10deg5cm AP (the issue's
+"every class at least 25"). Only JSON is read, capped in
 size; a file that is not a mempose-eval result is a one-line error, exit 2.
 """
 from __future__ import annotations
@@ -40,6 +42,12 @@ def read_metrics(path: Path) -> dict:
     return data
 
 
+def recall_10deg5cm(result: dict) -> float | None:
+    """The mean share of objects within 10deg5cm, or None for a result written before it was recorded."""
+    value = (result.get("pose_recall") or {}).get("mean", {}).get("10deg5cm")
+    return value if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
 def parse_row(text: str) -> tuple[str, list[Path]]:
     label, sep, files = text.partition("=")
     if not sep or not label.strip() or not files.strip():
@@ -48,15 +56,20 @@ def parse_row(text: str) -> tuple[str, list[Path]]:
 
 
 def table(rows: list[tuple[str, list[dict]]]) -> list[str]:
-    lines = ["| memory | seeds | " + " | ".join(METRICS) + " | lowest class 10deg5cm |",
-             "|---|---:|" + "---:|" * (len(METRICS) + 1)]
+    lines = ["| memory | seeds | " + " | ".join(METRICS) + " | recall 10deg5cm | lowest class 10deg5cm |",
+             "|---|---:|" + "---:|" * (len(METRICS) + 2)]
     for label, results in rows:
         columns = [[r["mean"][m] for r in results] for m in METRICS]
+        recalls = [recall_10deg5cm(r) for r in results]
+        columns.append(recalls if None not in recalls else None)
         worst = [min(r["per_class"].values(), key=lambda c: c["10deg5cm"]) for r in results]
         worst_names = [min(r["per_class"], key=lambda n: r["per_class"][n]["10deg5cm"]) for r in results]
         columns.append([w["10deg5cm"] for w in worst])
         cells = []
         for values in columns:
+            if values is None:
+                cells.append("-")
+                continue
             mean = sum(values) / len(values)
             cells.append(f"{mean:.1f}" + (f" ({min(values):.1f}-{max(values):.1f})" if len(values) > 1 else ""))
         cells[-1] += " " + "/".join(sorted(set(worst_names)))

@@ -35,6 +35,11 @@ def test_ablation_table_means_the_seeds_and_names_the_lowest_class():
     mean = (ra["mean"]["10deg5cm"] + rb["mean"]["10deg5cm"]) / 2
     low, high = sorted((ra["mean"]["10deg5cm"], rb["mean"]["10deg5cm"]))
     assert cells[8] == f"{mean:.1f} ({low:.1f}-{high:.1f})"
+    recalls = sorted(r["pose_recall"]["mean"]["10deg5cm"] for r in (ra, rb))
+    assert cells[9] == f"{sum(recalls) / 2:.1f} ({recalls[0]:.1f}-{recalls[1]:.1f})"
+    old_result = next(p for p in METRICS if "pose_recall" not in json.loads(p.read_text()))
+    done = script("ablation_table.py", f"old={old_result}")
+    assert done.returncode == 0 and done.stdout.strip().splitlines()[-1].split("|")[10].strip() == "-"
     worst = min(ra["per_class"], key=lambda n: ra["per_class"][n]["10deg5cm"])
     assert one.rstrip(" |").endswith(f"{ra['per_class'][worst]['10deg5cm']:.1f} {worst}")
 
