@@ -3,7 +3,8 @@
 
 Top: the weighted loss terms (pose, nocs, rec, total) against iterations, log scale. Bottom: the
 held-out metrics the run logged with ``--val-data`` (median rotation error per class, degrees, and the
-mean share within 10 degrees 5 cm and 5 degrees 2 cm). Several logs may be given (one line style each).
+mean share within 10 degrees 5 cm and 5 degrees 2 cm, regressed and, where the log has them, with the
+umeyama pose solver). Several logs may be given (one line style each).
 
     .venv/bin/python scripts/plot_learning_curve.py models/tiny_next.train.log.jsonl models/tiny_700.train.log.jsonl -o out/curve.png
 """
@@ -80,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in classes:
             xs, ys = series(records, f"val_rot_med_{name}")
             ax_rot.plot(xs, ys, style, marker=".", label=f"{name} {tag}".strip())
-        for key, label in (("val_10d5cm", "10°5cm"), ("val_5d2cm", "5°2cm")):
+        for key, label in (("val_10d5cm", "10°5cm"), ("val_5d2cm", "5°2cm"),
+                           ("val_umeyama_10d5cm", "10°5cm umeyama"), ("val_umeyama_5d2cm", "5°2cm umeyama")):
             xs, ys = series(records, key)
             if xs:
                 ax_acc.plot(xs, ys, style, marker=".", label=f"{label} {tag}".strip())

@@ -41,7 +41,7 @@ def test_log_survives_sigkill_and_resume_identical_to_a_straight_run(tmp_path, s
     straight = log_records(straight_log)
     # iteration 0 (held-out only), then one line per iteration; metrics every 2 iterations
     assert [r["iter"] for r in straight] == list(range(9))
-    assert all("val_rot_med" in r for r in straight if r["iter"] % 2 == 0)
+    assert all("val_rot_med" in r and "val_umeyama_rot_med" in r for r in straight if r["iter"] % 2 == 0)
     assert not any("val_rot_med" in r for r in straight if r["iter"] % 2)
     assert all("total" in r for r in straight[1:])
 

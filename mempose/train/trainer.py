@@ -441,7 +441,7 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
             atomic_write_bytes(settings.log, "".join(json.dumps(r) + "\n" for r in history).encode())
             log_file = open(settings.log, "a", encoding="utf-8")  # noqa: SIM115 (closed below)
         if settings.val_data:
-            from mempose.train.validate import heldout_metrics, load_heldout, predict_heldout
+            from mempose.train.validate import heldout_metrics, load_heldout, predict_heldout_poses
 
             # the set itself (NocsTrainDataset reads it), so a user set's frames are read with its ids
             heldout = load_heldout(settings.val_data, model.config.category_set, model.config.num_points,
@@ -457,7 +457,9 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     def validate(done: int) -> dict[str, float | None]:
         if heldout is None or (done % settings.val_every and done != settings.iters):
             return {}
-        return heldout_metrics(predict_heldout(model, heldout, device), heldout)
+        poses = predict_heldout_poses(model, heldout, device, solvers=("regression", "umeyama"))
+        return {**heldout_metrics(poses["regression"], heldout),
+                **heldout_metrics(poses["umeyama"], heldout, prefix="val_umeyama_")}
 
     if start_iter < settings.iters and weights != start_weights:
         if rank == 0 and not settings.quiet:

@@ -7,6 +7,11 @@ error and the share of instances within 10 degrees and 5 cm and within 5 degrees
 symmetric classes are the category set's (:meth:`SymmetryRules.from_category_set`). The
 benchmark table comes from ``mempose-run`` + ``mempose-eval`` on the exported model.
 
+The trainer logs them for two pose solvers (:mod:`mempose.geometry.pose_solver`) of the same forward
+pass: the regression (``val_*``) and the umeyama fit of the head's keypoint NOCS (``val_umeyama_*``),
+which is how the shipped model is exported, so a change of the recipe that acts on the NOCS (their loss
+weight) shows on the curve of the solver that reads them.
+
 The inputs are built once (no augmentation, one fixed generator per instance), so every validation
 of a run sees the same points, and a resumed run logs the same numbers as an uninterrupted one.
 """
@@ -26,6 +31,7 @@ from mempose.data.pose_labels import label_similarity_transforms
 from mempose.data.preprocess import InstanceError, instance_inputs, prepare_depth
 from mempose.eval.metrics import SymmetryRules, pose_errors, pose_symmetry_codes
 from mempose.geometry.fps import fps_index_chain
+from mempose.geometry.pose_solver import check_pose_solver, solve_poses
 from mempose.train.dataset import NocsTrainDataset
 
 VAL_BATCH = 16
@@ -96,17 +102,26 @@ def load_heldout(roots: Sequence[str | os.PathLike], categories: CategorySet, nu
     )
 
 
-@torch.no_grad()
 def predict_heldout(model: torch.nn.Module, heldout: HeldOutSet, device: torch.device | str = "cpu") -> np.ndarray:
-    """(K, 4, 4) predicted ``[[sR, t], ...]`` in eval mode with frozen memory; the model's mode is restored.
+    """(K, 4, 4) predicted ``[[sR, t], ...]`` of the regression (:func:`predict_heldout_poses`)."""
+    return predict_heldout_poses(model, heldout, device)["regression"]
+
+
+@torch.no_grad()
+def predict_heldout_poses(model: torch.nn.Module, heldout: HeldOutSet, device: torch.device | str = "cpu",
+                          solvers: Sequence[str] = ("regression",)) -> dict[str, np.ndarray]:
+    """Per pose solver, (K, 4, 4) predicted ``[[sR, t], ...]`` from one forward pass in eval mode with
+    frozen memory; the model's mode is restored.
 
     The scale of ``sR`` is the predicted box's diagonal, as the runtime writes it (NOCS boxes have unit
     diagonal); only its rotation and translation enter :func:`pose_errors`.
     """
+    for solver in solvers:
+        check_pose_solver(solver)
     was_training = model.training
     model.eval()
     try:
-        blocks = []
+        blocks: dict[str, list[np.ndarray]] = {solver: [] for solver in solvers}
         for start in range(0, len(heldout), VAL_BATCH):
             part = slice(start, start + VAL_BATCH)
             points = heldout.points[part]
@@ -114,23 +129,28 @@ def predict_heldout(model: torch.nn.Module, heldout: HeldOutSet, device: torch.d
                    fps_index_chain(points.numpy(), model.config.sa_npoints, backend="open3d")]
             out = model(heldout.rgb[part].to(device), points.to(device), heldout.choose_idx[part].to(device),
                         heldout.category[part].to(device), fps_idx=fps)
-            rts = np.tile(np.eye(4), (len(points), 1, 1))
-            scale = torch.linalg.vector_norm(out["size"], dim=-1).double().cpu().numpy()
-            rts[:, :3, :3] = scale[:, None, None] * out["rotation"].double().cpu().numpy()
-            rts[:, :3, 3] = out["translation"].double().cpu().numpy()
-            blocks.append(rts)
+            heads = {key: out[key].double().cpu().numpy()
+                     for key in ("rotation", "translation", "size", "kpt_nocs", "keypoints")}
+            for solver in solvers:
+                rotation, translation, size, _ = solve_poses(solver, heads["rotation"], heads["translation"],
+                                                             heads["size"], heads["kpt_nocs"], heads["keypoints"])
+                rts = np.tile(np.eye(4), (len(points), 1, 1))
+                rts[:, :3, :3] = np.linalg.norm(size, axis=-1)[:, None, None] * rotation
+                rts[:, :3, 3] = translation
+                blocks[solver].append(rts)
     finally:
         model.train(was_training)
-    return np.concatenate(blocks)
+    return {solver: np.concatenate(parts) for solver, parts in blocks.items()}
 
 
 def _finite_or_none(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
-def heldout_metrics(pred_rts: np.ndarray, heldout: HeldOutSet) -> dict[str, float | None]:
-    """Flat ``val_*`` metrics: per class and mean (over the classes present) of
-    ``rot_med`` (degrees), ``trans_med`` (cm), ``10d5cm`` and ``5d2cm`` (%). Non-finite becomes None."""
+def heldout_metrics(pred_rts: np.ndarray, heldout: HeldOutSet, prefix: str = "val_") -> dict[str, float | None]:
+    """Flat ``{prefix}*`` metrics: per class and mean (over the classes present) of
+    ``rot_med`` (degrees), ``trans_med`` (cm), ``10d5cm`` and ``5d2cm`` (%), and ``val_instances``
+    (with the default prefix). Non-finite becomes None."""
     errors = np.stack([pose_errors(pred_rts[i:i + 1], heldout.gt_rts[i:i + 1], heldout.symmetry[i:i + 1])[0, 0]
                        for i in range(len(heldout))])
     rotation, translation = errors[:, 0], errors[:, 1]
@@ -153,9 +173,10 @@ def heldout_metrics(pred_rts: np.ndarray, heldout: HeldOutSet) -> dict[str, floa
             "5d2cm": 100.0 * float(within_5_2[rows].mean()),
         }
         for key, value in values.items():
-            metrics[f"val_{key}_{name}"] = _finite_or_none(value)
+            metrics[f"{prefix}{key}_{name}"] = _finite_or_none(value)
             per_class[key].append(value)
     for key, values in per_class.items():
-        metrics[f"val_{key}"] = _finite_or_none(float(np.mean(values)))
-    metrics["val_instances"] = float(len(heldout))
+        metrics[f"{prefix}{key}"] = _finite_or_none(float(np.mean(values)))
+    if prefix == "val_":
+        metrics["val_instances"] = float(len(heldout))
     return metrics
