@@ -176,8 +176,11 @@ def test_empty_dir_is_used(tiny_ckpt, tmp_path):
 
 
 def start_export(ckpt: Path, target: Path, *extra: str) -> subprocess.Popen:
+    # SIGINT as a terminal delivers it: a suite started in the background by a shell inherits SIGINT
+    # ignored, which the export rightly keeps ignored (InterruptGuard), and the test would measure that.
     return subprocess.Popen([*EXPORT_CLI, str(ckpt), "-o", str(target), "--overwrite", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def wait_for(condition, proc: subprocess.Popen, what: str) -> None:
