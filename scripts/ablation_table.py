@@ -8,7 +8,9 @@ Each argument is ``LABEL=FILE[,FILE...]``, one file per seed. A row gives the me
 every NOCS metric (AP in %) and, with two or more seeds, the seeds' min-max under it; then the recall
 within 10deg5cm (``pose_recall``: the share of objects, which unlike the AP does not depend on how tied
 scores are ordered; "-" where a file has none), and last the lowest class's 10deg5cm AP (the issue's
-"every class at least 25"). Only JSON is read, capped in
+"every class at least 25"). ``--class-recall camera,mug`` adds those classes' recall within 10deg5cm;
+``--first-column model`` names the row labels' column (default "memory"), e.g. for rows of one model's
+point-sampling seeds (scripts/sampling_spread.sh). Only JSON is read, capped in
 size; a file that is not a mempose-eval result is a one-line error, exit 2.
 """
 from __future__ import annotations
@@ -42,9 +44,12 @@ def read_metrics(path: Path) -> dict:
     return data
 
 
-def recall_10deg5cm(result: dict) -> float | None:
-    """The mean share of objects within 10deg5cm, or None for a result written before it was recorded."""
-    value = (result.get("pose_recall") or {}).get("mean", {}).get("10deg5cm")
+def recall_10deg5cm(result: dict, category: str | None = None) -> float | None:
+    """The share of objects within 10deg5cm (the mean over classes, or one class's), or None for a result
+    written before it was recorded or without that class."""
+    recall = result.get("pose_recall") or {}
+    value = (recall.get("mean") if category is None else recall.get("per_class", {}).get(category)) or {}
+    value = value.get("10deg5cm")
     return value if isinstance(value, (int, float)) and math.isfinite(value) else None
 
 
@@ -55,13 +60,16 @@ def parse_row(text: str) -> tuple[str, list[Path]]:
     return label.strip(), [Path(f) for f in files.split(",") if f]
 
 
-def table(rows: list[tuple[str, list[dict]]]) -> list[str]:
-    lines = ["| memory | seeds | " + " | ".join(METRICS) + " | recall 10deg5cm | lowest class 10deg5cm |",
-             "|---|---:|" + "---:|" * (len(METRICS) + 2)]
+def table(rows: list[tuple[str, list[dict]]], class_recall: tuple[str, ...] = (),
+          first_column: str = "memory") -> list[str]:
+    lines = [f"| {first_column} | seeds | " + " | ".join(METRICS) + " | recall 10deg5cm | "
+             + "".join(f"{name} recall 10deg5cm | " for name in class_recall) + "lowest class 10deg5cm |",
+             "|---|---:|" + "---:|" * (len(METRICS) + 2 + len(class_recall))]
     for label, results in rows:
         columns = [[r["mean"][m] for r in results] for m in METRICS]
-        recalls = [recall_10deg5cm(r) for r in results]
-        columns.append(recalls if None not in recalls else None)
+        for category in (None, *class_recall):
+            recalls = [recall_10deg5cm(r, category) for r in results]
+            columns.append(recalls if None not in recalls else None)
         worst = [min(r["per_class"].values(), key=lambda c: c["10deg5cm"]) for r in results]
         worst_names = [min(r["per_class"], key=lambda n: r["per_class"][n]["10deg5cm"]) for r in results]
         columns.append([w["10deg5cm"] for w in worst])
@@ -84,9 +92,13 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     parser = OneLineParser(prog="ablation_table.py", description=__doc__.splitlines()[0])
     parser.add_argument("rows", nargs="+", help="LABEL=FILE[,FILE...] (one mempose-eval --json file per seed)")
+    parser.add_argument("--class-recall", default="", metavar="CLASS[,CLASS...]",
+                        help="also these classes' recall within 10deg5cm ('-' where a file has none)")
+    parser.add_argument("--first-column", default="memory", metavar="NAME", help="header of the label column")
     args = parser.parse_args(argv)
+    class_recall = tuple(name.strip() for name in args.class_recall.split(",") if name.strip())
     rows = [(label, [read_metrics(p) for p in paths]) for label, paths in map(parse_row, args.rows)]
-    print("\n".join(table(rows)))
+    print("\n".join(table(rows, class_recall, args.first_column)))
     return 0
 
 if __name__ == "__main__":

@@ -44,6 +44,22 @@ def test_ablation_table_means_the_seeds_and_names_the_lowest_class():
     assert one.rstrip(" |").endswith(f"{ra['per_class'][worst]['10deg5cm']:.1f} {worst}")
 
 
+def test_ablation_table_adds_the_recall_of_named_classes():
+    recorded = [p for p in METRICS if "pose_recall" in json.loads(p.read_text())]
+    a, b = recorded[:2]
+    done = script("ablation_table.py", f"m={a},{b}", "--class-recall", "camera,mug", "--first-column", "model")
+    assert done.returncode == 0, done.stderr
+    header, _, row = done.stdout.strip().splitlines()
+    names = [c.strip() for c in header.strip("|").split("|")]
+    assert names[0] == "model" and names[10:12] == ["camera recall 10deg5cm", "mug recall 10deg5cm"]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    for column, category in ((10, "camera"), (11, "mug")):
+        values = sorted(json.loads(p.read_text())["pose_recall"]["per_class"][category]["10deg5cm"] for p in (a, b))
+        assert cells[column] == f"{sum(values) / 2:.1f} ({values[0]:.1f}-{values[1]:.1f})"
+    done = script("ablation_table.py", f"m={a}", "--class-recall", "no_such_class")
+    assert done.returncode == 0 and [c.strip() for c in done.stdout.splitlines()[-1].split("|")][11] == "-"
+
+
 def test_ablation_table_refuses_what_is_not_an_eval_result(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"mean": {"IoU25": float("nan")}, "per_class": {}}))
@@ -98,6 +114,26 @@ def test_evaluate_next_model_writes_both_memory_rows_and_refuses_a_missing_check
     assert again.returncode == 0, again.stderr[-2000:]
     missing = evaluate(str(tmp_path / "missing.pt"), env)
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
+
+    # sampling_spread.sh: the same export on other point-sampling seeds, umeyama, frozen memory
+    def spread(eval_dir: Path, seeds: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", str(ROOT / "scripts" / "sampling_spread.sh"), str(eval_dir)],
+                              capture_output=True, text=True, timeout=600, cwd=ROOT,
+                              env={**os.environ, "HELDOUT": str(rendered_frames), "SEEDS": seeds})
+    done = spread(tmp_path / "eval" / "tiny", "1 2")
+    assert done.returncode == 0, done.stderr[-2000:]
+    sampled = tmp_path / "eval" / "tiny" / "sampling"
+    assert sorted(p.name for p in sampled.glob("*.metrics.json")) == ["s1.metrics.json", "s2.metrics.json"]
+    seeded = [[obj["R"] for line in (sampled / f"run_s{seed}" / "poses.jsonl").open()
+               for obj in json.loads(line)["objects"]] for seed in (1, 2)]
+    assert len(seeded[0]) == len(rotations["frozen_umeyama"])
+    assert seeded[0] != rotations["frozen_umeyama"] and seeded[0] != seeded[1]  # other point samples
+    summary = json.loads((sampled / "run_s1" / "summary.json").read_text())
+    assert summary["pose_solver"] == "umeyama"
+    for eval_dir, seeds in ((tmp_path / "no-export", "1"), (tmp_path / "eval" / "tiny", "1 x")):
+        refused = spread(eval_dir, seeds)
+        assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+    assert not (tmp_path / "no-export").exists() and not (sampled / "run_sx").exists()
 
 
 def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_path):
