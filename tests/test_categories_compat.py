@@ -71,7 +71,10 @@ def test_models_tiny_pt_and_its_copy_from_before_category_sets_load_as_the_nocs_
     for path in ("models/tiny.pt", legacy_file):
         model = MemPose.from_checkpoint(path)
         assert model.config.category_set == NOCS and model.memory.bank.shape[0] == 6
-        preset = get_preset("tiny").replace(memory_length=model.config.memory_length)
+        # the shipped recipe's fourth cycle trains with the NOCS loss weight 6 (docs/shipped_model.md)
+        preset = get_preset("tiny").replace(memory_length=model.config.memory_length,
+                                            loss_weights=model.config.loss_weights)
+        assert dict(model.config.loss_weights)["nocs"] == 6.0
         assert MemPoseConfig.from_dict(read_checkpoint(path)["config"]).to_dict() == preset.to_dict()
 
 
