@@ -1,8 +1,10 @@
-# Sourced by train_next_model.sh, train_third_cycle.sh and train_fourth_cycle.sh: the settings, run
-# names and mempose-train flags their runs share, in one place. SEED, MEMORY (0: buffer length 0),
-# THREADS and OUT_DIR come from the environment; RUN_SUFFIX names the run (_nomem, _s<seed>) in every
-# stage. LOSS_WEIGHTS ("nocs=6 pose=0.5": mempose-train --loss-weight) changes the loss balance of a later
-# cycle only, from its first iteration on; WEIGHTS_SUFFIX names that cycle's file (_nocs6_pose0.5).
+# Sourced by train_next_model.sh and the later cycles' scripts (train_third_cycle.sh ...
+# train_fifth_cycle.sh): the settings, run names and mempose-train flags their runs share, in one place.
+# SEED, MEMORY (0: buffer length 0), THREADS and OUT_DIR come from the environment; RUN_SUFFIX names the
+# run (_nomem, _s<seed>) in every stage. LOSS_WEIGHTS ("nocs=6 pose=0.5": mempose-train --loss-weight)
+# changes the loss balance of a later cycle only, from its first iteration on; WEIGHTS_SUFFIX names that
+# cycle's file (_nocs6_pose0.5). HIDDEN_HANDLE=symmetric (mempose-train --symmetric-hidden-handle: a
+# hidden-handle mug labelled yaw-free) likewise, from a later cycle's first iteration on; suffix _hhsym.
 BIN=.venv/bin
 D=out/data
 SEED=${SEED:-0}
@@ -24,6 +26,18 @@ for weight in $LOSS_WEIGHTS; do
   WEIGHTS_SUFFIX+=_${weight/=/}
   WEIGHT_ARGS+=(--loss-weight "$weight")
 done
+HIDDEN_HANDLE=${HIDDEN_HANDLE:-}
+HANDLE_SUFFIX=
+HANDLE_ARGS=()
+case $HIDDEN_HANDLE in
+  "") ;;
+  symmetric) HANDLE_SUFFIX=_hhsym; HANDLE_ARGS=(--symmetric-hidden-handle) ;;
+  *) echo "$(basename "$0"): HIDDEN_HANDLE is '$HIDDEN_HANDLE'; the only rule is 'symmetric'" >&2; exit 2 ;;
+esac
+if [ -n "$HIDDEN_HANDLE" ] && [ "$(basename "$0")" != train_fifth_cycle.sh ]; then  # earlier files have no suffix for it
+  echo "$(basename "$0"): HIDDEN_HANDLE changes the fifth cycle (train_fifth_cycle.sh)" >&2
+  exit 2
+fi
 
 recipe_train() {  # NAME [mempose-train flags: --data, --iters, ...]: resume (or start) OUT_DIR/NAME.pt
   local name=$1
@@ -42,12 +56,14 @@ print(int(read_checkpoint(sys.argv[1])['train_meta']['iterations']))" "$1"
 
 start_cycle() {  # PROG ORDINAL SOURCE START PREVIOUS_STAGE NAME: a later triangular2 cycle's first file
   # OUT_DIR/NAME.pt, copied once from SOURCE at exactly START iterations. Where SOURCE is short of START,
-  # PREVIOUS_STAGE (a script, same variables, ITERS=START) finishes it first; a SOURCE elsewhere in the
-  # schedule is refused (exit 2). SOURCE itself is never written here.
+  # PREVIOUS_STAGE (a script, same variables, ITERS=START, LOSS_WEIGHTS=PREVIOUS_LOSS_WEIGHTS, no
+  # HIDDEN_HANDLE) finishes it first; a SOURCE elsewhere in the schedule is refused (exit 2). SOURCE
+  # itself is never written here.
   local prog=$1 ordinal=$2 source=$3 start=$4 previous=$5 name=$6 held
   [ ! -f "$OUT_DIR/$name.pt" ] || return 0
   if [ "$(checkpoint_iterations "$source")" -lt "$start" ]; then
-    ITERS=$start SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR LOSS_WEIGHTS= "$previous"
+    ITERS=$start SEED=$SEED MEMORY=$MEMORY THREADS=$THREADS OUT_DIR=$OUT_DIR \
+        LOSS_WEIGHTS=${PREVIOUS_LOSS_WEIGHTS:-} HIDDEN_HANDLE= "$previous"
   fi
   held=$(checkpoint_iterations "$source")
   if [ "$held" != "$start" ]; then  # e.g. a source trained past START with ITERS: another schedule position
@@ -59,11 +75,12 @@ start_cycle() {  # PROG ORDINAL SOURCE START PREVIOUS_STAGE NAME: a later triang
 }
 
 train_cycle() {  # NAME END TITLE: --resume OUT_DIR/NAME.pt to END on the wide data (no --schedule-iters:
-  # the saved scheduler goes on into its next cycle), with LOSS_WEIGHTS, then draw its learning curve
+  # the saved scheduler goes on into its next cycle), with LOSS_WEIGHTS and HIDDEN_HANDLE, then draw its
+  # learning curve
   local name=$1 end=$2 title=$3
   scripts/next_model_data.sh train heldout wide
   recipe_train "$name" --data "$D/train_a" --data "$D/train_b" --data "$D/train_c" --iters "$end" \
-      "${WEIGHT_ARGS[@]}"
+      "${WEIGHT_ARGS[@]}" "${HANDLE_ARGS[@]}"
   "$BIN/python" scripts/plot_learning_curve.py "$OUT_DIR/$name.train.log.jsonl" models/tiny_700.train.log.jsonl \
       -o "$OUT_DIR/$name.curve.png" --overwrite --title "$title"
 }

@@ -313,6 +313,34 @@ def test_dataset_rotation_label_is_yaw_free_for_bottle_not_camera(data_root):
     assert np.abs(labels[(0, 2)] - labels[(2, 2)]).max() > 0.1
 
 
+def test_hidden_handle_mug_label_is_yaw_free_only_when_asked(tmp_path):
+    """``symmetric_hidden_handle``: a mug whose handle is hidden gets the bottle's canonical label (two
+    yaws of it, one label); a visible-handle mug, and a camera labelled handle_visibility 0 (not a
+    handle-rule class), keep their rotations; without the option every mug keeps its own (AG-Pose)."""
+    tilt = rot_x(20) @ rot_z(-15)
+    frames = {"hidden_a": (6, tilt @ rot_y(35), 0), "hidden_b": (6, tilt @ rot_y(-120), 0),
+              "visible": (6, tilt @ rot_y(35), 1), "camera": (3, tilt @ rot_y(35), 0)}
+    for stem, (class_id, rotation, visibility) in frames.items():
+        write_frame(tmp_path, f"scene_1/{stem}", [obj(1, class_id, rotation=rotation)], visibility=[visibility])
+    labels = {}
+    for option in (False, True):
+        dataset = NocsTrainDataset(tmp_path, augment=False, intrinsics=INTR, symmetric_hidden_handle=option)
+        assert len(dataset) == 4
+        for index in range(4):
+            item = dataset[index]
+            stem = item["stem"].rsplit("/", 1)[-1]
+            assert int(item["handle_visibility"]) == frames[stem][2]
+            labels[(option, stem)] = item["rotation"].numpy().astype(np.float64)
+    for stem, (_, rotation, _) in frames.items():
+        np.testing.assert_allclose(labels[(False, stem)], rotation, atol=1e-6)
+        if stem.startswith("hidden"):
+            np.testing.assert_allclose(labels[(True, stem)], canonical_symmetric_rotation(rotation), atol=1e-6)
+        else:
+            np.testing.assert_allclose(labels[(True, stem)], rotation, atol=1e-6)
+    np.testing.assert_allclose(labels[(True, "hidden_a")], labels[(True, "hidden_b")], atol=1e-5)
+    assert np.abs(labels[(True, "hidden_a")] - frames["hidden_a"][1]).max() > 0.1  # the rule did change it
+
+
 # ----------------------------------------------------------------------------- colour augmentation
 def test_colour_adjustments_hand_cases():
     image = np.zeros((2, 2, 3), dtype=np.uint8)

@@ -148,12 +148,14 @@ def test_next_model_data_refuses_an_unknown_part_before_writing_anything(tmp_pat
 
 
 
-@pytest.mark.parametrize(("script", "source", "start", "held", "expected"), [
-    ("train_third_cycle.sh", "tiny_next.pt", 4000, 4400, "holds 4400 iterations; the third cycle starts from 4000"),
-    ("train_fourth_cycle.sh", "tiny_c3.pt", 6000, 6400, "holds 6400 iterations; the fourth cycle starts from 6000"),
+@pytest.mark.parametrize(("script", "source", "start", "held", "expected", "weights"), [
+    ("train_third_cycle.sh", "tiny_next.pt", 4000, 4400, "holds 4400 iterations; the third cycle starts from 4000", ""),
+    ("train_fourth_cycle.sh", "tiny_c3.pt", 6000, 6400, "holds 6400 iterations; the fourth cycle starts from 6000", ""),
+    ("train_fifth_cycle.sh", "tiny_c4_nocs6.pt", 8000, 8400, "holds 8400 iterations; the fifth cycle starts from 8000",
+     "nocs=6"),
 ])
 def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_nothing(tmp_path, script, source, start,
-                                                                                      held, expected):
+                                                                                      held, expected, weights):
     """A source trained past the cycle's start sits elsewhere in the schedule: refused (exit 2, one line) before
     any copy."""
     import torch
@@ -167,9 +169,26 @@ def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_not
     models.mkdir()
     torch.save(payload, models / source)
     done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "OUT_DIR": str(models)})
+                          timeout=120, env={**os.environ, "OUT_DIR": str(models), "LOSS_WEIGHTS": weights,
+                                            "HIDDEN_HANDLE": "symmetric" if script == "train_fifth_cycle.sh" else ""})
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [f"{script}: {models / source} {expected}"]
     assert sorted(p.name for p in models.iterdir()) == [source]
+
+
+@pytest.mark.parametrize(("script", "rule", "expected"), [
+    ("train_fifth_cycle.sh", "yes", "train_fifth_cycle.sh: HIDDEN_HANDLE is 'yes'; the only rule is 'symmetric'"),
+    ("train_fourth_cycle.sh", "symmetric", "train_fourth_cycle.sh: HIDDEN_HANDLE changes the fifth cycle"),
+    ("train_next_model.sh", "symmetric", "train_next_model.sh: HIDDEN_HANDLE changes the fifth cycle"),
+])
+def test_the_hidden_handle_rule_is_checked_before_any_file_is_named_or_written(tmp_path, script, rule, expected):
+    """HIDDEN_HANDLE names the fifth cycle's file (_hhsym) and no earlier one: anything else is refused first."""
+    models = tmp_path / "models"
+    models.mkdir()
+    done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OUT_DIR": str(models), "HIDDEN_HANDLE": rule})
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+    assert done.stderr.startswith(expected), done.stderr
+    assert list(models.iterdir()) == []
 
 
 @pytest.mark.parametrize(("script", "weights", "expected"), [

@@ -1,7 +1,10 @@
 """mempose-train on real synthetic NOCS-layout files: loss goes down, resume is exact, DDP keeps banks equal."""
 from __future__ import annotations
 
+import json
 import os
+import pickle
+import shutil
 import socket
 
 import numpy as np
@@ -10,11 +13,13 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from mempose.categories import NOCS
 from mempose.data.synth import main as synth_main
 from mempose.model.checkpoint import read_checkpoint
 from mempose.model.config import get_preset
 from mempose.model.losses import LOSS_TERMS
 from mempose.model.network import MemPose
+from mempose.safe_pickle import load_data_pickle
 from mempose.train.cli import main as train_main
 from mempose.train.dataset import NocsTrainDataset
 from mempose.train.trainer import TrainSettings, batch_stream, epoch_batches, train
@@ -97,6 +102,59 @@ def test_loss_weights_change_on_resume_from_that_iteration_and_stay(tmp_path, sy
     for key, value in a["state_dict"].items():
         assert torch.equal(value, b["state_dict"][key]), key
     assert a["train_meta"]["last_loss"]["iter"] == 6
+
+
+@pytest.fixture(scope="module")
+def hidden_handle_root(synth_root, tmp_path_factory):
+    """synth_root's frames with every mug's handle labelled hidden (the label pickles rewritten)."""
+    root = tmp_path_factory.mktemp("hidden_handle")
+    shutil.copytree(synth_root, root, dirs_exist_ok=True)
+    mug = NOCS.class_id("mug")
+    for path in root.rglob("*_label.pkl"):
+        label = load_data_pickle(path)
+        label["handle_visibility"] = np.where(np.asarray(label["class_ids"]) == mug, 0,
+                                              np.asarray(label["handle_visibility"]))
+        with open(path, "wb") as handle:
+            pickle.dump(label, handle)
+    return root
+
+
+def test_symmetric_hidden_handle_turned_on_by_resume_applies_from_there_and_stays(tmp_path, hidden_handle_root):
+    """``symmetric_hidden_handle`` on a resume: recorded once in the history, saved in the settings, kept
+    by a later resume without it (3 -> 8 with it equals 3 -> 4 with it, 4 -> 8 without, to the bit), and
+    it changes the training where hidden-handle mugs are drawn (3 -> 8 without it differs)."""
+    data = hidden_handle_root
+    drawn = NocsTrainDataset([str(data)], seed=0, augment=False)
+    mug = drawn.categories.index("mug")
+    hidden_mugs = 0
+    for iteration, epoch, indices in batch_stream(drawn, 4, 0, 3, 0, 1):
+        if iteration >= 8:
+            break
+        drawn.set_epoch(epoch)
+        hidden_mugs += sum(int(drawn[int(i)]["category"]) == mug for i in indices)
+    assert hidden_mugs > 0  # else the runs below could not differ
+
+    def run(name, steps):
+        out = tmp_path / f"{name}.pt"
+        train(settings(out, data, iters=3))
+        for iters, flag in steps:
+            summary = train(settings(out, data, iters=iters, resume=True, symmetric_hidden_handle=flag))
+        return read_checkpoint(out), summary
+
+    turned_on, summary = run("on", [(8, True)])
+    stepped, _ = run("stepped", [(4, True), (8, False)])
+    plain, _ = run("plain", [(8, False)])
+    assert [r for r in summary["history"] if "symmetric_hidden_handle" in r] == [
+        {"iter": 3, "symmetric_hidden_handle": True}]
+    assert json.loads(stepped["train_meta"]["settings"])["symmetric_hidden_handle"] is True
+    assert json.loads(plain["train_meta"]["settings"])["symmetric_hidden_handle"] is False
+    assert turned_on["extra"]["history"] == stepped["extra"]["history"]
+    for key, value in turned_on["state_dict"].items():
+        assert torch.equal(value, stepped["state_dict"][key]), key
+    assert any(not torch.equal(value, plain["state_dict"][key]) for key, value in turned_on["state_dict"].items())
+    with pytest.raises(ValueError, match="symmetric_hidden_handle"):
+        train(settings(tmp_path / "other.pt", data, iters=2, symmetric_hidden_handle=True),
+              dataset=NocsTrainDataset([str(data)], seed=0))
 
 
 def test_cli_trains_and_reports_usage_errors(tmp_path, synth_root, capsys):

@@ -73,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="override one loss weight (repeatable; pose, div, ocd, rec, nocs, delta); saved in "
                              "the checkpoint, kept by --resume; with --resume a changed weight applies from the "
                              "checkpoint's iteration on and is recorded in the history")
+    parser.add_argument("--symmetric-hidden-handle", action="store_true",
+                        help="label a mug whose handle is hidden (handle_visibility 0) yaw-free, as a bottle "
+                             "(the evaluation scores it so; AG-Pose keeps its labelled yaw); saved in the "
+                             "checkpoint, kept by --resume; with --resume it applies from the checkpoint's "
+                             "iteration on and is recorded in the history")
     parser.add_argument("--memory-length", type=int, default=None,
                         help="override the preset's memory length L (0 = the no-memory baseline)")
     parser.add_argument("--categories", default=None, metavar="NAME|FILE",
@@ -109,6 +114,7 @@ def _main(argv: list[str] | None) -> int:
         memory_length=args.memory_length, categories=args.categories, device=args.device, threads=args.threads,
         progress=progress_enabled(args), quiet=args.quiet, log=args.log, val_data=args.val_data,
         val_every=args.val_every, depth_cache_mb=args.depth_cache_mb, loss_weights=dict(args.loss_weight),
+        symmetric_hidden_handle=args.symmetric_hidden_handle,
         extra_meta={"command": " ".join(sys.argv)},
     )
     try:

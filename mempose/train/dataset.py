@@ -34,7 +34,8 @@ from mempose.categories import BUILTIN_CATEGORY_SETS, NOCS, CategorySet
 
 # SYMMETRIC_CATEGORIES: the NOCS categories whose rotation about the object y-axis is free (AG-Pose sym_ids
 # 0, 1, 3), re-exported. The labels of a set's symmetry "y" classes are canonicalised (the NOCS set's are
-# these); the mug is never canonicalised in training, whatever its handle visibility.
+# these); the mug keeps its labelled yaw, whatever its handle visibility (AG-Pose), unless the dataset is
+# asked for ``symmetric_hidden_handle``.
 from mempose.conventions import (
     DEFAULT_IMAGE_SIZE,
     DEFAULT_MIN_VALID_POINTS,
@@ -284,11 +285,17 @@ class NocsTrainDataset(Dataset):
         depth_cache_bytes: keep the hole-filled depth of frames in memory up to this many bytes (the
             fill is deterministic and the costliest step of an item; 0 = no cache). Frames past the
             budget are filled every time, so memory stays bounded whatever the dataset's size.
+        symmetric_hidden_handle: also canonicalise the label of a handle-rule object (the NOCS mug)
+            whose ``handle_visibility`` is 0, as for a symmetry "y" class. Its yaw cannot be seen, and
+            the evaluation scores it as y-symmetric (:meth:`mempose.categories.Category.is_y_symmetric`);
+            labelled as is (AG-Pose, the default) it asks the network for a yaw nothing in the input
+            shows, and for NOCS that depend on it.
 
     Item (dict; tensors unless noted):
         ``rgb`` (3, S, S) float32 ImageNet-normalised; ``points`` (N, 3) float32 camera frame metres;
         ``choose_idx`` (N,) int64 in the S x S grid; ``category`` () int64; ``rotation`` (3, 3)
-        float32 (canonicalised for the set's symmetry "y" classes: NOCS bottle/bowl/can); ``translation`` (3,) float32 metres; ``size``
+        float32 (canonicalised for the set's symmetry "y" classes: NOCS bottle/bowl/can; with
+        ``symmetric_hidden_handle`` also for a hidden-handle mug); ``translation`` (3,) float32 metres; ``size``
         (3,) float32 metric box extents (scale * sizes); ``point_mask`` (N,) bool inliers;
         ``handle_visibility`` () int64; ``stem`` str ``<root>/<stem>``.
 
@@ -323,6 +330,7 @@ class NocsTrainDataset(Dataset):
         fill_holes: bool = True,
         categories: CategorySet | Sequence[str] = NOCS,
         depth_cache_bytes: int = 0,
+        symmetric_hidden_handle: bool = False,
     ) -> None:
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
@@ -347,6 +355,7 @@ class NocsTrainDataset(Dataset):
         self.category_set = training_category_set(categories)
         self.categories = self.category_set.names
         self.symmetric_categories = self.category_set.y_symmetric_names
+        self.symmetric_hidden_handle = bool(symmetric_hidden_handle)
         self.epoch = 0
         self.depth_cache_bytes = int(depth_cache_bytes)
         self._depth_cache: dict[int, np.ndarray] = {}
@@ -470,7 +479,10 @@ class NocsTrainDataset(Dataset):
 
         point_mask = self._inliers(frame_index, frame, category, points, inputs, rotation, translation, scale,
                                    np.asarray(gt["sizes"][k], dtype=np.float64))
-        label_rotation = canonical_symmetric_rotation(rotation) if category in self.symmetric_categories else rotation
+        handle_visibility = int(gt["handle_visibility"][k])
+        yaw_free = (self.category_set.category(category).is_y_symmetric(handle_visibility != 0)
+                    if self.symmetric_hidden_handle else category in self.symmetric_categories)
+        label_rotation = canonical_symmetric_rotation(rotation) if yaw_free else rotation
         return {
             "rgb": torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32)),
             "points": torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
@@ -480,7 +492,7 @@ class NocsTrainDataset(Dataset):
             "translation": torch.from_numpy(translation.astype(np.float32)),
             "size": torch.from_numpy(size),
             "point_mask": torch.from_numpy(point_mask),
-            "handle_visibility": torch.tensor(int(gt["handle_visibility"][k]), dtype=torch.int64),
+            "handle_visibility": torch.tensor(handle_visibility, dtype=torch.int64),
             "stem": self._name(frame_index),
         }
 

@@ -27,6 +27,12 @@ A resumed run that changes them (a later cycle with another loss balance) goes o
 with the new weights and writes a history record ``{"iter": N, "loss_weights": {...}}``, so the log
 says where the balance changed.
 
+The hidden-handle label rule (``--symmetric-hidden-handle``, :attr:`TrainSettings.symmetric_hidden_handle`;
+:class:`mempose.train.dataset.NocsTrainDataset`) is a training setting of the same kind: off by default
+(AG-Pose's labels), saved in the checkpoint's settings, kept by a ``--resume`` without the flag, and when
+a resume turns it on it applies from that iteration with the record ``{"iter": N,
+"symmetric_hidden_handle": true}``. Once on, a run keeps it (there is no flag to turn it off).
+
 Multi-GPU: run under ``torchrun``; rank r takes the r-th slice of every global batch, gradients are
 averaged by DDP, and the memory entries of all ranks are gathered (in rank order) before the update,
 which every rank applies with the same noise, so the banks stay identical on every rank.
@@ -39,7 +45,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +101,7 @@ class TrainSettings:
     val_every: int = 100  # held-out metrics every this many iterations (a multiple of log_every)
     depth_cache_mb: int = 2048  # hole-filled depth kept in memory (bounded; 0 = none)
     loss_weights: dict[str, float] = field(default_factory=dict)  # overrides by term (module doc)
+    symmetric_hidden_handle: bool = False  # hidden-handle mugs get yaw-free labels (module doc)
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -280,12 +287,7 @@ def check_resumable(payload: dict[str, Any], path: Path, config: MemPoseConfig, 
                                   f"the same --categories)")
         raise TrainUsageError(f"{path}: was trained with {key} {saved_config.get(key)!r} but this run builds "
                               f"{wanted[key]!r}; --resume needs the same network")
-    try:
-        saved = json.loads(meta.get("settings", "{}"))
-    except (TypeError, ValueError):
-        saved = {}
-    if not isinstance(saved, dict):
-        return
+    saved = saved_settings(payload)
     for name in RESUME_SETTINGS:
         if name == "schedule_iters":
             # Compared by the saved run's effective length (no --schedule-iters means its --iters), so a
@@ -302,6 +304,16 @@ def check_resumable(payload: dict[str, Any], path: Path, config: MemPoseConfig, 
         if saved_value != value:
             raise TrainUsageError(f"{path}: was trained with {flag(name)} {saved_value} but this run asks for "
                                   f"{value}; --resume needs the same value")
+
+
+def saved_settings(payload: dict[str, Any]) -> dict[str, Any]:
+    """The settings a mempose-train checkpoint was saved with (``train_meta["settings"]``), {} if unreadable."""
+    meta = payload.get("train_meta")
+    try:
+        saved = json.loads(meta.get("settings", "{}")) if isinstance(meta, dict) else {}
+    except (TypeError, ValueError):
+        return {}
+    return saved if isinstance(saved, dict) else {}
 
 
 def check_log_path(log: str, settings: TrainSettings) -> None:
@@ -364,12 +376,19 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         torch.cuda.set_device(device)
     if settings.batch % world:
         raise ValueError(f"global batch {settings.batch} is not divisible by {world} ranks")
+    saved_rule = resume_payload is not None and saved_settings(resume_payload).get("symmetric_hidden_handle") is True
+    rule_turned_on = resume_payload is not None and settings.symmetric_hidden_handle and not saved_rule
+    settings = replace(settings, symmetric_hidden_handle=settings.symmetric_hidden_handle or saved_rule)
+    if getattr(dataset, "symmetric_hidden_handle", settings.symmetric_hidden_handle) != settings.symmetric_hidden_handle:
+        raise TrainUsageError(f"the dataset's symmetric_hidden_handle is {dataset.symmetric_hidden_handle}, the "
+                              f"run's {settings.symmetric_hidden_handle}")
     model = build_model(settings).to(device)
     if dataset is None:
         from mempose.train.dataset import NocsTrainDataset
 
         dataset = NocsTrainDataset(settings.data, seed=settings.seed, categories=model.config.category_set,
-                                   depth_cache_bytes=settings.depth_cache_mb << 20)
+                                   depth_cache_bytes=settings.depth_cache_mb << 20,
+                                   symmetric_hidden_handle=settings.symmetric_hidden_handle)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=settings.base_lr, weight_decay=0.0)
@@ -467,6 +486,10 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
                 f"{name} {start_weights.get(name)} -> {value}" for name, value in weights.items()
                 if start_weights.get(name) != value))
         add_record({"iter": start_iter, "loss_weights": weights})
+    if start_iter < settings.iters and rule_turned_on:
+        if rank == 0 and not settings.quiet:
+            print(f"hidden-handle labels yaw-free from iteration {start_iter} on")
+        add_record({"iter": start_iter, "symmetric_hidden_handle": True})
     if start_iter == 0 and heldout is not None:
         add_record({"iter": 0, **validate(0)})
     progress = None
