@@ -175,34 +175,24 @@ def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_not
     assert sorted(p.name for p in models.iterdir()) == [source]
 
 
-@pytest.mark.parametrize(("script", "rule", "expected"), [
-    ("train_fifth_cycle.sh", "yes", "train_fifth_cycle.sh: HIDDEN_HANDLE is 'yes'; the only rule is 'symmetric'"),
-    ("train_fourth_cycle.sh", "symmetric", "train_fourth_cycle.sh: HIDDEN_HANDLE changes the fifth cycle"),
-    ("train_next_model.sh", "symmetric", "train_next_model.sh: HIDDEN_HANDLE changes the fifth cycle"),
+@pytest.mark.parametrize(("script", "variable", "value", "expected"), [
+    ("train_fourth_cycle.sh", "LOSS_WEIGHTS", "nocs=6 rec=1/..",
+     "train_fourth_cycle.sh: LOSS_WEIGHTS item 'rec=1/..' is not NAME=NUMBER"),
+    ("train_third_cycle.sh", "LOSS_WEIGHTS", "nocs", "train_third_cycle.sh: LOSS_WEIGHTS item 'nocs' is not NAME=NUMBER"),
+    ("train_next_model.sh", "LOSS_WEIGHTS", "nocs=6", "train_next_model.sh: LOSS_WEIGHTS changes a later cycle"),
+    ("train_fifth_cycle.sh", "HIDDEN_HANDLE", "yes",
+     "train_fifth_cycle.sh: HIDDEN_HANDLE is 'yes'; the only rule is 'symmetric'"),
+    ("train_fourth_cycle.sh", "HIDDEN_HANDLE", "symmetric", "train_fourth_cycle.sh: HIDDEN_HANDLE changes the fifth cycle"),
+    ("train_next_model.sh", "HIDDEN_HANDLE", "symmetric", "train_next_model.sh: HIDDEN_HANDLE changes the fifth cycle"),
 ])
-def test_the_hidden_handle_rule_is_checked_before_any_file_is_named_or_written(tmp_path, script, rule, expected):
-    """HIDDEN_HANDLE names the fifth cycle's file (_hhsym) and no earlier one: anything else is refused first."""
+def test_a_cycle_variant_is_checked_before_any_file_is_named_or_written(tmp_path, script, variable, value, expected):
+    """LOSS_WEIGHTS and HIDDEN_HANDLE name a later cycle's file, so a malformed value is refused before anything
+    is copied; the first stage has the recipe's weights (a variant is a later cycle), and HIDDEN_HANDLE names the
+    fifth cycle's file (_hhsym) and no earlier one."""
     models = tmp_path / "models"
     models.mkdir()
     done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "OUT_DIR": str(models), "HIDDEN_HANDLE": rule})
-    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
-    assert done.stderr.startswith(expected), done.stderr
-    assert list(models.iterdir()) == []
-
-
-@pytest.mark.parametrize(("script", "weights", "expected"), [
-    ("train_fourth_cycle.sh", "nocs=6 rec=1/..", "train_fourth_cycle.sh: LOSS_WEIGHTS item 'rec=1/..' is not NAME=NUMBER"),
-    ("train_third_cycle.sh", "nocs", "train_third_cycle.sh: LOSS_WEIGHTS item 'nocs' is not NAME=NUMBER"),
-    ("train_next_model.sh", "nocs=6", "train_next_model.sh: LOSS_WEIGHTS changes a later cycle"),
-])
-def test_loss_weights_of_a_cycle_are_checked_before_any_file_is_named_or_written(tmp_path, script, weights, expected):
-    """LOSS_WEIGHTS names the cycle's file, so a malformed item is refused before anything is copied; the
-    first stage has the recipe's weights (a variant is a later cycle)."""
-    models = tmp_path / "models"
-    models.mkdir()
-    done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "OUT_DIR": str(models), "LOSS_WEIGHTS": weights})
+                          env={**os.environ, "OUT_DIR": str(models), variable: value})
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
     assert done.stderr.startswith(expected), done.stderr
     assert list(models.iterdir()) == []
