@@ -259,6 +259,34 @@ def test_dataset_constructor_errors(tmp_path):
         NocsTrainDataset([str(tmp_path / "missing")])
 
 
+def test_instance_weights_draw_a_class_that_much_more_often(data_root):
+    """``instance_weights``: a frame's instance is drawn with probability proportional to its class's
+    weight (the first of :meth:`instance_order`, a full permutation); without them the order is the
+    uniform permutation of before, draw for draw; the items follow."""
+    uniform = NocsTrainDataset(data_root, augment=False, intrinsics=INTR)
+    weighted = NocsTrainDataset(data_root, augment=False, intrinsics=INTR, instance_weights={"camera": 3})
+    frame = uniform.read_frame(0)  # a bottle (instance 1) and a camera (instance 2)
+    assert [inst.category for inst in frame.instances] == ["bottle", "camera"]
+    np.testing.assert_array_equal(uniform.instance_order(frame, np.random.default_rng(5)),
+                                  np.random.default_rng(5).permutation(2))
+    rng = np.random.default_rng(0)
+    orders = np.array([weighted.instance_order(frame, rng) for _ in range(20000)])
+    assert all(sorted(order) == [0, 1] for order in orders[:100])
+    assert np.mean(orders[:, 0] == 1) == pytest.approx(0.75, abs=0.015)
+    cameras = {}
+    for name, dataset in (("uniform", uniform), ("weighted", weighted)):
+        picks = []
+        for epoch in range(60):
+            dataset.set_epoch(epoch)
+            picks.append(int(dataset[0]["category"]))
+        cameras[name] = picks.count(2)  # network id of the camera
+    assert cameras["weighted"] >= cameras["uniform"] + 10, cameras
+    with pytest.raises(ValueError, match="'teapot': not a class of the set nocs"):
+        NocsTrainDataset(data_root, intrinsics=INTR, instance_weights={"teapot": 2})
+    with pytest.raises(ValueError, match="must be a finite number above 0"):
+        NocsTrainDataset(data_root, intrinsics=INTR, instance_weights={"mug": 0})
+
+
 # ------------------------------------------------------------------------- canonicalisation
 def _canonical_by_search(rotation, steps=7200):
     """Naive twin: the yaw variant R Ry(psi) with the largest x-z trace, by brute force over psi."""

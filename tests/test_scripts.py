@@ -184,11 +184,14 @@ def test_a_later_cycle_refuses_a_source_elsewhere_in_the_schedule_and_writes_not
      "train_fifth_cycle.sh: HIDDEN_HANDLE is 'yes'; the only rule is 'symmetric'"),
     ("train_fourth_cycle.sh", "HIDDEN_HANDLE", "symmetric", "train_fourth_cycle.sh: HIDDEN_HANDLE changes the fifth cycle"),
     ("train_next_model.sh", "HIDDEN_HANDLE", "symmetric", "train_next_model.sh: HIDDEN_HANDLE changes the fifth cycle"),
+    ("train_fifth_cycle.sh", "INSTANCE_WEIGHTS", "mug=3 mug=../x",
+     "train_fifth_cycle.sh: INSTANCE_WEIGHTS item 'mug=../x' is not CLASS=NUMBER"),
+    ("train_fourth_cycle.sh", "INSTANCE_WEIGHTS", "mug=3", "train_fourth_cycle.sh: INSTANCE_WEIGHTS changes the fifth cycle"),
 ])
 def test_a_cycle_variant_is_checked_before_any_file_is_named_or_written(tmp_path, script, variable, value, expected):
-    """LOSS_WEIGHTS and HIDDEN_HANDLE name a later cycle's file, so a malformed value is refused before anything
-    is copied; the first stage has the recipe's weights (a variant is a later cycle), and HIDDEN_HANDLE names the
-    fifth cycle's file (_hhsym) and no earlier one."""
+    """LOSS_WEIGHTS, HIDDEN_HANDLE and INSTANCE_WEIGHTS name a later cycle's file, so a malformed value is refused
+    before anything is copied; the first stage has the recipe's weights (a variant is a later cycle), and
+    HIDDEN_HANDLE and INSTANCE_WEIGHTS name the fifth cycle's file (_hhsym, _iwmug3) and no earlier one."""
     models = tmp_path / "models"
     models.mkdir()
     done = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True, timeout=120,

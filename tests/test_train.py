@@ -157,6 +157,34 @@ def test_symmetric_hidden_handle_turned_on_by_resume_applies_from_there_and_stay
               dataset=NocsTrainDataset([str(data)], seed=0))
 
 
+def test_instance_weights_given_on_resume_apply_from_there_and_stay(tmp_path, synth_root):
+    """``instance_weights`` on a resume: recorded once in the history, saved in the settings, kept by a
+    later resume without them (3 -> 6 with them equals 3 -> 4 with, 4 -> 6 without, to the bit), and
+    they change which instances train (3 -> 6 without them differs)."""
+    weights = {"mug": 20.0, "laptop": 0.05}
+
+    def run(name, steps):
+        out = tmp_path / f"{name}.pt"
+        train(settings(out, synth_root, iters=3))
+        for iters, given in steps:
+            summary = train(settings(out, synth_root, iters=iters, resume=True, instance_weights=given))
+        return read_checkpoint(out), summary
+
+    turned_on, summary = run("on", [(6, weights)])
+    stepped, _ = run("stepped", [(4, weights), (6, {})])
+    plain, _ = run("plain", [(6, {})])
+    assert [r for r in summary["history"] if "instance_weights" in r] == [{"iter": 3, "instance_weights": weights}]
+    assert json.loads(stepped["train_meta"]["settings"])["instance_weights"] == weights
+    assert json.loads(plain["train_meta"]["settings"])["instance_weights"] == {}
+    assert turned_on["extra"]["history"] == stepped["extra"]["history"]
+    for key, value in turned_on["state_dict"].items():
+        assert torch.equal(value, stepped["state_dict"][key]), key
+    assert any(not torch.equal(value, plain["state_dict"][key]) for key, value in turned_on["state_dict"].items())
+    with pytest.raises(ValueError, match="instance_weights"):
+        train(settings(tmp_path / "other.pt", synth_root, iters=2, instance_weights=weights),
+              dataset=NocsTrainDataset([str(synth_root)], seed=0))
+
+
 def test_cli_trains_and_reports_usage_errors(tmp_path, synth_root, capsys):
     out = tmp_path / "cli.pt"
     log = tmp_path / "log.jsonl"

@@ -123,6 +123,10 @@ def test_resume_with_no_checkpoint_yet_starts_fresh(synth_root, tmp_path):
     (["--loss-weight", "shape=1"], "--loss-weight shape: not a loss term; choose from pose, div, ocd"),
     (["--loss-weight", "nocs=-1"], "--loss-weight nocs=-1.0: a weight must be a finite number of 0 or more"),
     (["--loss-weight", "nocs=inf"], "--loss-weight nocs=inf: a weight must be a finite number of 0 or more"),
+    (["--instance-weight", "mug"], "argument --instance-weight: 'mug': expected CLASS=WEIGHT"),
+    (["--instance-weight", "teapot=2"], "--instance-weight teapot: not a class of the category set nocs"),
+    (["--instance-weight", "mug=0"], "--instance-weight mug=0.0: a weight must be a finite number above 0"),
+    (["--instance-weight", "mug=nan"], "--instance-weight mug=nan: a weight must be a finite number above 0"),
 ])
 def test_bad_settings_are_refused_before_any_work(synth_root, tmp_path, monkeypatch, capsys, change, reason):
     monkeypatch.chdir(tmp_path)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Callable
 
 import torch
 import torch.distributed as dist
@@ -28,15 +29,22 @@ from mempose.train.trainer import TrainSettings, train
 PROG = "mempose-train"
 
 
-def loss_weight_arg(text: str) -> tuple[str, float]:
-    """``NAME=VALUE`` of ``--loss-weight`` (the name and range are checked by the trainer)."""
-    name, sep, value = text.partition("=")
-    try:
-        if not sep:
-            raise ValueError
-        return name.strip(), float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE, e.g. nocs=6") from None
+def name_value_arg(form: str, example: str) -> Callable[[str], tuple[str, float]]:
+    """The parser of a ``NAME=NUMBER`` flag (``--loss-weight``, ``--instance-weight``); names and ranges
+    are checked by the trainer, which knows the loss terms and the category set."""
+    def parse(text: str) -> tuple[str, float]:
+        name, sep, value = text.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            return name.strip(), float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {form}, e.g. {example}") from None
+    return parse
+
+
+loss_weight_arg = name_value_arg("NAME=VALUE", "nocs=6")
+instance_weight_arg = name_value_arg("CLASS=WEIGHT", "mug=3")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                              "(the evaluation scores it so; AG-Pose keeps its labelled yaw); saved in the "
                              "checkpoint, kept by --resume; with --resume it applies from the checkpoint's "
                              "iteration on and is recorded in the history")
+    parser.add_argument("--instance-weight", type=instance_weight_arg, action="append", default=[],
+                        metavar="CLASS=WEIGHT",
+                        help="pick a frame's instances of this class WEIGHT times as often as others (each item "
+                             "is one instance of its frame, uniform by default; repeatable); saved in the "
+                             "checkpoint, kept by --resume; with --resume other weights apply from the "
+                             "checkpoint's iteration on and are recorded in the history")
     parser.add_argument("--memory-length", type=int, default=None,
                         help="override the preset's memory length L (0 = the no-memory baseline)")
     parser.add_argument("--categories", default=None, metavar="NAME|FILE",
@@ -114,7 +128,7 @@ def _main(argv: list[str] | None) -> int:
         memory_length=args.memory_length, categories=args.categories, device=args.device, threads=args.threads,
         progress=progress_enabled(args), quiet=args.quiet, log=args.log, val_data=args.val_data,
         val_every=args.val_every, depth_cache_mb=args.depth_cache_mb, loss_weights=dict(args.loss_weight),
-        symmetric_hidden_handle=args.symmetric_hidden_handle,
+        symmetric_hidden_handle=args.symmetric_hidden_handle, instance_weights=dict(args.instance_weight),
         extra_meta={"command": " ".join(sys.argv)},
     )
     try:

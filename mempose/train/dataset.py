@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -290,6 +290,11 @@ class NocsTrainDataset(Dataset):
             the evaluation scores it as y-symmetric (:meth:`mempose.categories.Category.is_y_symmetric`);
             labelled as is (AG-Pose, the default) it asks the network for a yaw nothing in the input
             shows, and for NOCS that depend on it.
+        instance_weights: class name -> weight (> 0) for picking a frame's instance: an item is one
+            instance of its frame, drawn uniformly (AG-Pose, the default: none given); with weights, an
+            instance of a class of weight ``w`` is drawn ``w`` times as often as one of weight 1 (classes
+            not named weigh 1). It shifts the training mix toward a class, e.g. the mug, whose yaw rests
+            on a small part, without repeating frames (:meth:`instance_order`).
 
     Item (dict; tensors unless noted):
         ``rgb`` (3, S, S) float32 ImageNet-normalised; ``points`` (N, 3) float32 camera frame metres;
@@ -331,6 +336,7 @@ class NocsTrainDataset(Dataset):
         categories: CategorySet | Sequence[str] = NOCS,
         depth_cache_bytes: int = 0,
         symmetric_hidden_handle: bool = False,
+        instance_weights: Mapping[str, float] | None = None,
     ) -> None:
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
@@ -356,6 +362,13 @@ class NocsTrainDataset(Dataset):
         self.categories = self.category_set.names
         self.symmetric_categories = self.category_set.y_symmetric_names
         self.symmetric_hidden_handle = bool(symmetric_hidden_handle)
+        self.instance_weights = {str(name): float(w) for name, w in (instance_weights or {}).items()}
+        for name, weight in self.instance_weights.items():
+            if name not in self.categories:
+                raise ValueError(f"instance weight for {name!r}: not a class of the set "
+                                 f"{self.category_set.label} ({', '.join(self.categories)})")
+            if not (math.isfinite(weight) and weight > 0):
+                raise ValueError(f"instance weight {name}={weight!r}: must be a finite number above 0")
         self.epoch = 0
         self.depth_cache_bytes = int(depth_cache_bytes)
         self._depth_cache: dict[int, np.ndarray] = {}
@@ -437,7 +450,7 @@ class NocsTrainDataset(Dataset):
         if frame.gt is None:
             raise FrameError(f"{self._name(frame_index)}: no _label.pkl")
         depth = self._prepared_depth(frame_index, frame)
-        for k in rng.permutation(len(frame.instances)):
+        for k in self.instance_order(frame, rng):
             instance = frame.instances[int(k)]
             try:
                 inputs = instance_inputs(frame.rgb, depth, frame.mask_of(instance), instance.bbox, frame.intrinsics,
@@ -448,6 +461,20 @@ class NocsTrainDataset(Dataset):
                 continue
             return self._make_item(frame_index, frame, int(k), inputs, rng)
         return None
+
+    def instance_order(self, frame: Frame, rng: np.random.Generator) -> np.ndarray:
+        """The order in which ``frame``'s instances are tried (the item is the first usable one).
+
+        Without ``instance_weights``: a uniform permutation. With them: a weighted draw without
+        replacement, each next instance taken with probability proportional to its class's weight among
+        those left (Efraimidis-Spirakis: the instances sorted by ``log(u) / w``, u uniform in [0, 1)).
+        """
+        if not self.instance_weights:
+            return rng.permutation(len(frame.instances))
+        weights = np.array([self.instance_weights.get(inst.category, 1.0) for inst in frame.instances])
+        with np.errstate(divide="ignore"):  # u = 0 gives -inf: tried last
+            keys = np.log(rng.random(len(weights))) / weights
+        return np.argsort(-keys, kind="stable")
 
     def _prepared_depth(self, frame_index: int, frame: Frame) -> np.ndarray:
         cached = self._depth_cache.get(frame_index)

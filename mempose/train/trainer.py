@@ -33,6 +33,12 @@ The hidden-handle label rule (``--symmetric-hidden-handle``, :attr:`TrainSetting
 a resume turns it on it applies from that iteration with the record ``{"iter": N,
 "symmetric_hidden_handle": true}``. Once on, a run keeps it (there is no flag to turn it off).
 
+Instance weights (``--instance-weight CLASS=W``, :attr:`TrainSettings.instance_weights`; which instance
+of a frame an item is, :meth:`mempose.train.dataset.NocsTrainDataset.instance_order`) are one too: none
+by default (uniform, AG-Pose), saved in the checkpoint's settings, kept by a ``--resume`` without the
+flag; a resume that gives other weights applies them from its iteration with the record ``{"iter": N,
+"instance_weights": {...}}``.
+
 Multi-GPU: run under ``torchrun``; rank r takes the r-th slice of every global batch, gradients are
 averaged by DDP, and the memory entries of all ranks are gathered (in rank order) before the update,
 which every rank applies with the same noise, so the banks stay identical on every rank.
@@ -102,6 +108,7 @@ class TrainSettings:
     depth_cache_mb: int = 2048  # hole-filled depth kept in memory (bounded; 0 = none)
     loss_weights: dict[str, float] = field(default_factory=dict)  # overrides by term (module doc)
     symmetric_hidden_handle: bool = False  # hidden-handle mugs get yaw-free labels (module doc)
+    instance_weights: dict[str, float] = field(default_factory=dict)  # class -> weight of its instances (module doc)
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -230,6 +237,12 @@ def check_settings(settings: TrainSettings) -> dict[str, Any] | None:
                                   f"category set {init_config.category_set.label} (its memory and NOCS head are "
                                   f"sized for it), not {category_set.label}")
         init_config = init_config.replace(category_set=category_set)
+    for name, value in settings.instance_weights.items():
+        if name not in init_config.category_set.names:
+            raise TrainUsageError(f"--instance-weight {name}: not a class of the category set "
+                                  f"{init_config.category_set.label} ({', '.join(init_config.category_set.names)})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise TrainUsageError(f"--instance-weight {name}={value!r}: a weight must be a finite number above 0")
     out = Path(settings.out)
     if not os.path.lexists(out):
         return None  # also with --resume: a fresh start
@@ -379,16 +392,25 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
     saved_rule = resume_payload is not None and saved_settings(resume_payload).get("symmetric_hidden_handle") is True
     rule_turned_on = resume_payload is not None and settings.symmetric_hidden_handle and not saved_rule
     settings = replace(settings, symmetric_hidden_handle=settings.symmetric_hidden_handle or saved_rule)
+    saved_instance_weights = (saved_settings(resume_payload).get("instance_weights") or {}
+                              if resume_payload is not None else {})
+    instance_weights = {k: float(v) for k, v in (settings.instance_weights or saved_instance_weights).items()}
+    instance_weights_changed = resume_payload is not None and instance_weights != saved_instance_weights
+    settings = replace(settings, instance_weights=instance_weights)
     if getattr(dataset, "symmetric_hidden_handle", settings.symmetric_hidden_handle) != settings.symmetric_hidden_handle:
         raise TrainUsageError(f"the dataset's symmetric_hidden_handle is {dataset.symmetric_hidden_handle}, the "
                               f"run's {settings.symmetric_hidden_handle}")
+    if getattr(dataset, "instance_weights", settings.instance_weights) != settings.instance_weights:
+        raise TrainUsageError(f"the dataset's instance_weights are {dataset.instance_weights}, the run's "
+                              f"{settings.instance_weights}")
     model = build_model(settings).to(device)
     if dataset is None:
         from mempose.train.dataset import NocsTrainDataset
 
         dataset = NocsTrainDataset(settings.data, seed=settings.seed, categories=model.config.category_set,
                                    depth_cache_bytes=settings.depth_cache_mb << 20,
-                                   symmetric_hidden_handle=settings.symmetric_hidden_handle)
+                                   symmetric_hidden_handle=settings.symmetric_hidden_handle,
+                                   instance_weights=settings.instance_weights)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=settings.base_lr, weight_decay=0.0)
@@ -490,6 +512,11 @@ def train(settings: TrainSettings, dataset=None) -> dict[str, Any]:
         if rank == 0 and not settings.quiet:
             print(f"hidden-handle labels yaw-free from iteration {start_iter} on")
         add_record({"iter": start_iter, "symmetric_hidden_handle": True})
+    if start_iter < settings.iters and instance_weights_changed:
+        if rank == 0 and not settings.quiet:
+            print(f"instance weights from iteration {start_iter} on: "
+                  + (", ".join(f"{k} {v}" for k, v in settings.instance_weights.items()) or "none"))
+        add_record({"iter": start_iter, "instance_weights": settings.instance_weights})
     if start_iter == 0 and heldout is not None:
         add_record({"iter": 0, **validate(0)})
     progress = None
