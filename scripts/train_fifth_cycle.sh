@@ -8,6 +8,7 @@
 #
 #   LOSS_WEIGHTS="nocs=6" scripts/train_fifth_cycle.sh                         models/tiny_c5_nocs6.pt        (the control)
 #   LOSS_WEIGHTS="nocs=6" HIDDEN_HANDLE=symmetric scripts/train_fifth_cycle.sh  models/tiny_c5_nocs6_hhsym.pt  (the rule)
+#   LOSS_WEIGHTS="nocs=6" INSTANCE_WEIGHTS="mug=3" scripts/train_fifth_cycle.sh  models/tiny_c5_nocs6_iwmug3.pt  (a frame's mug drawn 3x as often)
 #   MEMORY=0 / SEED=1 ...                                                      as train_next_model.sh
 #
 # Both start from the fourth cycle's file with the same LOSS_WEIGHTS (models/tiny_c4_nocs6.pt, of which
@@ -18,7 +19,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/next_model_run.sh
-NAME=tiny_c5$RUN_SUFFIX$WEIGHTS_SUFFIX$HANDLE_SUFFIX
+NAME=tiny_c5$RUN_SUFFIX$WEIGHTS_SUFFIX$HANDLE_SUFFIX$INSTANCE_SUFFIX
 PREVIOUS_LOSS_WEIGHTS=$LOSS_WEIGHTS
 start_cycle train_fifth_cycle.sh fifth "$OUT_DIR/tiny_c4$RUN_SUFFIX$WEIGHTS_SUFFIX.pt" 8000 scripts/train_fourth_cycle.sh "$NAME"
-train_cycle "$NAME" "${ITERS:-10000}" "tiny: $NAME (fifth cycle${HIDDEN_HANDLE:+, hidden handle $HIDDEN_HANDLE})"
+train_cycle "$NAME" "${ITERS:-10000}" \
+  "tiny: $NAME (fifth cycle${HIDDEN_HANDLE:+, hidden handle $HIDDEN_HANDLE}${INSTANCE_WEIGHTS:+, instance weights $INSTANCE_WEIGHTS})"
