@@ -164,5 +164,6 @@ def test_bf16_backbone_of_the_trained_model_keeps_poses_within_the_tolerances(tm
     record = compare_sessions(PoseSession(model_dir, **unverified), bf16, objects=12)
     assert record["objects"] == 12
     assert record["passed"], record["rotation_deg"]
-    # measured with AMX: rotation max 0.026 deg, translation max 0.005 cm
-    assert record["rotation_deg"]["max"] < 0.2 and record["translation_cm"]["max"] < 0.05
+    # measured rotation max: 0.026 deg with AMX (Xeon), 0.31-0.33 deg with AVX512-BF16 (EPYC), either
+    # model; translation max 0.005 / 0.010 cm. Coordinates in bf16 moved rotations by 15 deg.
+    assert record["rotation_deg"]["max"] < 0.5 and record["translation_cm"]["max"] < 0.05
