@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The first stage (0-4000) of the shipped models/tiny.pt (issue 14: leave the mean-yaw plateau; the
-# second stage is scripts/train_third_cycle.sh) and of its memory ablation: the tiny preset on the
+# later stages are scripts/train_{third,fourth,fifth}_cycle.sh) and of its memory ablation: the tiny preset on the
 # 1200 synthetic frames of the 700-iteration model
 # shipped before, laid over 4000 iterations with two triangular2 learning-rate cycles (peaks at 1000 and
 # 3000), batch 12, one CPU thread (THREADS=2 when nothing else runs), held-out metrics every 200 iterations.
@@ -12,7 +12,7 @@
 #
 # OUT_DIR=DIR writes the run's checkpoint, log and curve there instead of models/ (what
 # scripts/reproduce_shipped_model.sh does). models/tiny_next.pt at 4000 was the shipped model of
-# 2026-12-22; models/tiny.pt is now models/tiny_c3.pt (its third cycle) at 6000.
+# 2026-12-22; models/tiny.pt is now models/tiny_c5_nocs6.pt (its fifth cycle) at 10000.
 # Each run continues its checkpoint when it exists (--resume) and appends to its log; the checkpoint
 # file is overwritten at every save (one file per run, not one per milestone). The frozen and updating
 # rows of the ablation are two inference modes of the same memory model (mempose-run with and

@@ -4,7 +4,7 @@
 # recipe's 1200 frames plus 1200 frames from 256 training instances per class instead of 32
 # (out/data/train_c, the "wide" part of next_model_data.sh). Why: at 4000 the camera and the laptop
 # underfit their own training frames, and the mug underfits and generalises badly from 32 instances
-# (docs/shipped_model.md). models/tiny.pt is a byte copy of models/tiny_c3.pt at 6000 (2026-12-23).
+# (docs/shipped_model.md). models/tiny.pt was a byte copy of models/tiny_c3.pt at 6000 on 2026-12-23.
 #
 #   scripts/train_third_cycle.sh                    models/tiny_c3.pt          from models/tiny_next.pt
 #   MEMORY=0 scripts/train_third_cycle.sh           models/tiny_c3_nomem.pt    from models/tiny_next_nomem.pt
