@@ -11,8 +11,8 @@
 #   LOSS_WEIGHTS="nocs=6" INSTANCE_WEIGHTS="mug=3" scripts/train_fifth_cycle.sh  models/tiny_c5_nocs6_iwmug3.pt  (a frame's mug drawn 3x as often)
 #   MEMORY=0 / SEED=1 ...                                                      as train_next_model.sh
 #
-# Both start from the fourth cycle's file with the same LOSS_WEIGHTS (models/tiny_c4_nocs6.pt, of which
-# models/tiny.pt is a byte copy), finished first where it is not (train_fourth_cycle.sh), copied once
+# Each starts from the fourth cycle's file with the same LOSS_WEIGHTS (models/tiny_c4_nocs6.pt, shipped
+# as models/tiny.pt on the morning of 2026-12-24; the control's 10000 is models/tiny.pt since), finished first where it is not (train_fourth_cycle.sh), copied once
 # at 8000 and continued by --resume with its optimizer, scheduler and RNG state; the weights are those
 # the checkpoint carries. HIDDEN_HANDLE applies from 8000 on (mempose-train --symmetric-hidden-handle,
 # recorded in the history). Run it again after an interruption: it goes on from the last save.
