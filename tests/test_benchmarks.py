@@ -117,3 +117,33 @@ def test_run_targets_refuses_an_existing_output_folder_before_any_work(tmp_path)
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and "exists" in done.stderr
     assert [p.name for p in earlier.iterdir()] == ["vits14_run1.json"]
     assert (earlier / "vits14_run1.json").read_text() == "{}"
+
+
+def test_int8_scopes_measures_every_variant_with_the_exports_own_check(tmp_path):
+    out = tmp_path / "scopes.json"
+    text = _script("int8_scopes.py", "--preset", "tiny", "--objects", "2", "--accuracy-objects", "4", "--runs", "2",
+                   "--json", str(out))
+    variants = json.loads(out.read_text())["variants"]
+    assert list(variants) == ["shipped", "point_int8", "keypoints_int8", "aggregation_int8", "all_int8", "fp32"]
+    assert variants["shipped"]["fp32_scopes"] == ["/point_branch/", "/keypoint_detector/", "/aggregation/"]
+    assert variants["point_int8"]["fp32_scopes"] == ["/keypoint_detector/", "/aggregation/"]
+    assert variants["all_int8"]["fp32_scopes"] == []
+    for name, result in variants.items():
+        assert math.isfinite(result["encoder_ms"]["median"]) and result["encoder_ms"]["median"] > 0, name
+        assert 0 < result["point_side_share"] < 1, name
+        assert set(result["branch_kernel_ms"]) == {"image", "point", "keypoints", "aggregation", "other"}
+        if name != "fp32":
+            accuracy = result["accuracy"]
+            assert accuracy["objects"] == 4 and 0 <= accuracy["fraction_within"] <= 1, name
+            assert math.isfinite(accuracy["rotation_deg"]["max"]), name
+            assert f"| {name} | {100 * accuracy['fraction_within']:.1f} % |" in text
+    # the point branch quantized really is another graph: its poses move, the shipped variant's do not
+    # (the random tiny model's int8 graph touches only the memory-entry MLP, unused by frozen poses)
+    assert variants["shipped"]["accuracy"]["rotation_deg"]["max"] == 0.0
+    assert variants["all_int8"]["accuracy"]["rotation_deg"]["max"] > 0.0
+
+    before = out.read_bytes()
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "int8_scopes.py"), "--json", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "exists; pass --overwrite" in done.stderr
+    assert out.read_bytes() == before

@@ -193,6 +193,23 @@ def test_failed_check_removes_the_int8_graphs_unless_forced(int8_dir, tmp_path):
         PoseSession(plain, precision="int8")
 
 
+def test_other_fp32_scopes_quantize_those_branches_and_are_recorded(int8_dir, tmp_path):
+    # benchmarks/int8_scopes.py measures the FP32_SCOPES choice with this argument: with no fp32 scope
+    # the point branch's constant-weight MatMuls become integer ones, with one scope only that one stays.
+    plain = fp32_only_copy(int8_dir[0], tmp_path / "plain")
+    report = quantize_model_dir(plain, objects=4, force=True, log=lambda _: None, fp32_scopes=("/aggregation/",))
+    assert report.kept and report.options["fp32_scopes"] == ["/aggregation/"]
+    assert load_manifest(plain).int8["options"]["fp32_scopes"] == ["/aggregation/"]
+    int8 = onnx.load(str(plain / "encoder.int8.onnx"))
+    integer = [n.name for n in int8.graph.node if n.op_type == "MatMulInteger"]
+    assert [n for n in integer if n.startswith("/point_branch/")]
+    assert [n for n in integer if n.startswith("/keypoint_detector/")]
+    assert not [n for n in integer if n.startswith("/aggregation/")]
+    assert set(report.options["excluded_nodes"]["encoder"]) >= {
+        n.name for n in onnx.load(str(plain / "encoder.onnx")).graph.node
+        if n.op_type in ("MatMul", "Gemm") and n.name.startswith("/aggregation/")}
+
+
 def test_mempose_run_with_int8_graphs(int8_dir, tmp_path):
     out, _ = int8_dir
     frames = tmp_path / "frames"

@@ -30,7 +30,10 @@ Decisions (their measurements: docs/performance.md, "Measurements behind the def
   (docs/shipped_model.md). Keeping those two fp32 costs almost no speed: on the AMX Xeon their
   branches ran 46.7 / 68.3 ms per 4-object vits14 batch in fp32 and 46.4 / 66.0 ms in int8
   (their time is attention products and memory-bound work, which int8 does not touch), against
-  210 / 92 ms for the DINOv2 blocks.
+  210 / 92 ms for the DINOv2 blocks. Measured again with ``benchmarks/int8_scopes.py`` on the
+  10000-iteration tiny.pt: with the point branch, the detector or GAFA in int8 only 81 / 89 / 81 %
+  of the objects are within the tolerances (all three: 72 %), for a vits14 encoder at most 11 %
+  faster (docs/performance.md).
 * int8 is faster only on CPUs with VNNI (``vpdpbusd``) or AMX; without them MLAS's u8s8 GEMM is no
   faster than its fp32 GEMM and dynamic quantization adds passes over every activation, so int8
   then buys smaller weight files only.
@@ -67,6 +70,8 @@ QUANTIZED_GRAPHS: tuple[str, ...] = ("encoder",)
 ENCODER_OP_TYPES: tuple[str, ...] = ("MatMul",)
 REDUCE_RANGE = True
 INT8_SUFFIX = ".int8.onnx"
+# Name scopes (exported node-name prefixes) whose MatMuls and Gemms stay fp32; see the module docstring.
+FP32_SCOPES: tuple[str, ...] = ("/point_branch/", "/keypoint_detector/", "/aggregation/")
 
 # How the export's own steps open the directory they are still writing (load_manifest / PoseSession)
 EXPORT_CHECK = {"allow_staging": True, "allow_unverified": True}
@@ -99,7 +104,8 @@ def int8_file_name(fp32_file: str) -> str:
     return stem + INT8_SUFFIX
 
 
-def quantization_options(reduce_range: bool = REDUCE_RANGE) -> dict[str, Any]:
+def quantization_options(reduce_range: bool = REDUCE_RANGE,
+                         fp32_scopes: Sequence[str] = FP32_SCOPES) -> dict[str, Any]:
     """The settings recorded in the manifest (``manifest["int8"]["options"]``)."""
     import onnxruntime
 
@@ -111,7 +117,7 @@ def quantization_options(reduce_range: bool = REDUCE_RANGE) -> dict[str, Any]:
         "reduce_range": bool(reduce_range),
         "op_types": {name: list(ENCODER_OP_TYPES) for name in QUANTIZED_GRAPHS},
         "extra_options": {"MatMulConstBOnly": True},
-        "fp32_scopes": list(FP32_SCOPES),
+        "fp32_scopes": list(fp32_scopes),
         "onnxruntime": onnxruntime.__version__,
     }
 
@@ -132,11 +138,7 @@ def vector_weight_matmuls(path: Path) -> list[str]:
             if node.op_type == "MatMul" and node.input[1] in ranks and ranks[node.input[1]] != 2]
 
 
-# Name scopes (exported node-name prefixes) whose MatMuls and Gemms stay fp32; see the module docstring.
-FP32_SCOPES: tuple[str, ...] = ("/point_branch/", "/keypoint_detector/", "/aggregation/")
-
-
-def scoped_matmuls(path: Path, scopes: tuple[str, ...] = FP32_SCOPES) -> list[str]:
+def scoped_matmuls(path: Path, scopes: Sequence[str] = FP32_SCOPES) -> list[str]:
     """The names to exclude for the MatMul and Gemm nodes whose names start with one of ``scopes``.
 
     The dynamic quantizer first replaces every Gemm ``G`` by a MatMul named ``G_MatMul`` (and an Add),
@@ -147,7 +149,7 @@ def scoped_matmuls(path: Path, scopes: tuple[str, ...] = FP32_SCOPES) -> list[st
     graph = onnx.load(str(path), load_external_data=False).graph
     names = []
     for node in graph.node:
-        if node.name.startswith(scopes) and node.op_type in ("MatMul", "Gemm"):
+        if node.name.startswith(tuple(scopes)) and node.op_type in ("MatMul", "Gemm"):
             names.append(node.name)
             if node.op_type == "Gemm":
                 names.append(node.name + "_MatMul")
@@ -166,18 +168,19 @@ def quantizable_matmuls(path: Path, excluded: Sequence[str]) -> list[str]:
             and node.input[1] in weights and node.name not in skip]
 
 
-def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool) -> list[str]:
+def quantize_graph(source: Path, target: Path, op_types: tuple[str, ...], reduce_range: bool,
+                   fp32_scopes: Sequence[str] = FP32_SCOPES) -> list[str]:
     """Write the dynamic int8 version of the fp32 graph ``source`` to ``target`` and check it.
 
     Returns the names of the nodes of ``op_types`` left in fp32 (:func:`vector_weight_matmuls`,
-    :func:`scoped_matmuls`).
+    :func:`scoped_matmuls` of ``fp32_scopes``).
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    excluded = sorted(set(vector_weight_matmuls(source)) | set(scoped_matmuls(source)))
+    excluded = sorted(set(vector_weight_matmuls(source)) | set(scoped_matmuls(source, fp32_scopes)))
     if not quantizable_matmuls(source, excluded):
         raise NothingToQuantize(f"{source.name} has no MatMul with a constant weight outside the fp32 scopes "
-                                f"({', '.join(FP32_SCOPES)}), so int8 has nothing to quantize")
+                                f"({', '.join(fp32_scopes) or 'none'}), so int8 has nothing to quantize")
     quant_logger = logging.getLogger()  # the quantizer warns about pre-processing through the root logger
     level = quant_logger.level
     quant_logger.setLevel(logging.ERROR)
@@ -239,8 +242,12 @@ def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
                        reduce_range: bool = REDUCE_RANGE, rotation_tol_deg: float = ROTATION_TOLERANCE_DEG,
                        translation_tol_cm: float = TRANSLATION_TOLERANCE_CM,
                        min_fraction: float = MIN_PASS_FRACTION, threads: int | None = None,
-                       log: Callable[[str], None] = print) -> Int8Report:
+                       log: Callable[[str], None] = print,
+                       fp32_scopes: Sequence[str] = FP32_SCOPES) -> Int8Report:
     """Add int8 graphs to the fp32 model directory ``model_dir`` and check them (see module doc).
+
+    ``fp32_scopes``: the name scopes whose MatMuls stay fp32 (default :data:`FP32_SCOPES`; other values
+    are for measuring the choice, ``benchmarks/int8_scopes.py``), recorded in the manifest's options.
 
     The manifest gains ``"int8": {"graphs", "options", "accuracy", "passed"}`` and the int8 files
     in ``"files"``. When the check fails and not ``force``, the int8 files are deleted and the
@@ -258,8 +265,8 @@ def quantize_model_dir(model_dir: str | os.PathLike, objects: int = DEFAULT_TEST
             fp32_file = manifest.graph(name).file
             graphs[name] = int8_file_name(fp32_file)
             kept_fp32[name] = quantize_graph(model_dir / fp32_file, model_dir / graphs[name], ENCODER_OP_TYPES,
-                                             reduce_range)
-        options = {**quantization_options(reduce_range), "excluded_nodes": kept_fp32}
+                                             reduce_range, fp32_scopes)
+        options = {**quantization_options(reduce_range, fp32_scopes), "excluded_nodes": kept_fp32}
         data = {**original, "files": [*original["files"], *graphs.values()],
                 "int8": {"graphs": graphs, "options": options, "accuracy": None, "passed": None}}
         write_manifest(model_dir, data)
