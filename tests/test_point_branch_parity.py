@@ -6,7 +6,7 @@ driving the very same modules, with every SA level's first layer on the grouped 
 tensors. Checked for the tiny and vits14 widths in eval and training mode (outputs, gradients,
 running statistics; float64 for exactness, float32 against the Conv form's own rounding), for the
 shipped ``models/tiny.pt`` through the whole encoder, and for the exported graph (no Conv, no
-Transpose, MatMuls only).
+Transpose, MatMuls and Gemms only).
 """
 from __future__ import annotations
 
@@ -213,7 +213,12 @@ def test_exported_point_branch_is_matmuls_without_transposes():
     # the scales of an SA level with features share one MatMul for their first layers
     shared_first = sum(len(sa.mlps) - 1 for sa in net.sa_layers[1:])
     assert "Conv" not in ops and "Transpose" not in ops and "BatchNormalization" not in ops
-    assert ops.count("MatMul") == layers - shared_first  # BatchNorms folded in
+    # BatchNorms folded in. A SharedMLP's layers run on 2-D rows: one Gemm with its bias each (onnxruntime
+    # fuses the ReLU), except the SA levels' first layers (a MatMul on the grouped xyz for level 0, one
+    # shared MatMul on the N points for the others)
+    first_layers = sum(len(sa.mlps) for sa in net.sa_layers)
+    assert ops.count("Gemm") == layers - first_layers
+    assert ops.count("MatMul") == first_layers - shared_first
     feeds = {"points": points.numpy(), **{n: idx.numpy() for n, idx in zip(names[1:], chain)}}
     (got,) = open_session(blob).run(None, feeds)
     with torch.no_grad():

@@ -21,8 +21,9 @@ Conventions:
 * SharedMLP layer = 1x1 convolution **without bias** + BatchNorm + ReLU, every layer including the
   last (votenet's ``pytorch_utils.SharedMLP`` with ``bn=True``). The parameters are stored as
   ``Conv2d`` / ``Conv1d`` + ``BatchNorm`` modules (AG-Pose's state dict), but a 1x1 convolution is a
-  per-point linear map, so the layer runs as ``F.linear`` on the channels-last tensor (a MatMul in
-  the exported graph, which int8 / bf16 kernels handle; a Conv is not quantized);
+  per-point linear map, so the layer runs as ``F.linear`` on the 2-D (rows, C) view of the
+  channels-last tensor (in the exported graph a Gemm carrying the folded BatchNorm's bias, with the
+  ReLU fused by onnxruntime; int8 / bf16 kernels handle it, a Conv is not quantized);
 * grouping uses ``use_xyz=True``: the neighbour-minus-centre offset (3 channels) comes **before**
   the grouped features of each neighbour;
 * the FPS chain is an input: ``fps_idx[l]`` (B, npoints[l]) int64 indexes the level l-1 points
@@ -106,13 +107,20 @@ class SharedMLP(nn.Module):
         ``first_pre_norm``: the first layer's linear map ``F.linear(x, *self.layer_affine(0))``,
         computed by the caller in another (equal) way; ``x`` is then not read and may be None.
         """
+        lead = (first_pre_norm if first_pre_norm is not None else x).shape[:-1]
+        # Every layer on the 2-D (rows, C) view: exported, each is one Gemm with its bias, and
+        # onnxruntime fuses the ReLU after it (FusedGemm); on (B, S, K, C) it is MatMul, Add, Relu.
+        if first_pre_norm is not None:
+            first_pre_norm = first_pre_norm.reshape(-1, first_pre_norm.shape[-1])
+        else:
+            x = x.reshape(-1, x.shape[-1])
         for layer in range(len(self.layers) // 3):
             if layer == 0 and first_pre_norm is not None:
                 pre_norm = first_pre_norm
             else:
                 pre_norm = F.linear(x, *self.layer_affine(layer))
             x = self.activate(layer, pre_norm)
-        return x
+        return x.reshape(*lead, x.shape[-1])
 
     def layer_affine(self, layer: int) -> tuple[Tensor, Tensor | None]:
         """``(W, b)`` of layer ``layer``'s linear map, (C_out, C_in) and (C_out,) or None.
