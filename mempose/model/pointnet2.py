@@ -22,8 +22,9 @@ Conventions:
   last (votenet's ``pytorch_utils.SharedMLP`` with ``bn=True``). The parameters are stored as
   ``Conv2d`` / ``Conv1d`` + ``BatchNorm`` modules (AG-Pose's state dict), but a 1x1 convolution is a
   per-point linear map, so the layer runs as ``F.linear`` on the 2-D (rows, C) view of the
-  channels-last tensor (in the exported graph a Gemm carrying the folded BatchNorm's bias, with the
-  ReLU fused by onnxruntime; int8 / bf16 kernels handle it, a Conv is not quantized);
+  channels-last tensor (in the exported graph a MatMul for an SA level's first layer, a Gemm carrying
+  the folded BatchNorm's bias for every other, with the ReLU fused by onnxruntime; int8 / bf16
+  kernels handle both, a Conv is not quantized);
 * grouping uses ``use_xyz=True``: the neighbour-minus-centre offset (3 channels) comes **before**
   the grouped features of each neighbour;
 * the FPS chain is an input: ``fps_idx[l]`` (B, npoints[l]) int64 indexes the level l-1 points
