@@ -146,6 +146,29 @@ def branch_of(node_name: str) -> str:
     return ENCODER_BRANCHES.get(scope, OTHER_BRANCH)
 
 
+def benchmark_checkpoint(preset: str, checkpoint: str | None, work: Path) -> Path:
+    """``checkpoint``, or (None) a fresh ``preset`` model with seed-0 random weights saved under ``work``."""
+    if checkpoint:
+        return Path(checkpoint)
+    torch.manual_seed(0)
+    path = work / f"{preset}.pt"
+    fresh = MemPose(get_preset(preset))
+    if fresh.memory is not None:  # a warm bank, so that the memory read really runs
+        with torch.no_grad():
+            fresh.memory.bank.normal_()
+            fresh.memory.fill.fill_(fresh.memory.length)
+    fresh.save_checkpoint(path)
+    return path
+
+
+def encoder_feeds(batch: dict[str, np.ndarray], npoints: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """The encoder graph's inputs for a batch: its rgb, points and choose_idx plus their FPS chain."""
+    feeds = {key: batch[key] for key in ("rgb", "points", "choose_idx")}
+    for level, idx in enumerate(fps_index_chain(batch["points"], npoints)):
+        feeds[f"fps_idx{level}"] = idx
+    return feeds
+
+
 def encoder_branch_profile(graph: Path, batch: dict[str, np.ndarray], npoints: tuple[int, ...], threads: int,
                            runs: int) -> dict:
     """Kernel time of one encoder graph by branch, from an onnxruntime profile of ``runs`` runs (after
@@ -156,9 +179,7 @@ def encoder_branch_profile(graph: Path, batch: dict[str, np.ndarray], npoints: t
     options.enable_profiling = True
     options.profile_file_prefix = str(Path(tempfile.mkdtemp(prefix="mempose_profile_")) / "encoder")
     session = open_session(graph, threads, options)
-    feeds = {key: batch[key] for key in ("rgb", "points", "choose_idx")}
-    for level, idx in enumerate(fps_index_chain(batch["points"], npoints)):
-        feeds[f"fps_idx{level}"] = idx
+    feeds = encoder_feeds(batch, npoints)
     for _ in range(runs + 1):
         session.run(None, feeds)
         time.sleep(PAUSE_S)
@@ -345,17 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_global_pool(args.threads)  # before the export's own checks open sessions
 
     work = Path(tempfile.mkdtemp(prefix="mempose_fps_"))
-    if args.checkpoint:
-        checkpoint = Path(args.checkpoint)
-    else:
-        torch.manual_seed(0)
-        checkpoint = work / f"{args.preset}.pt"
-        fresh = MemPose(get_preset(args.preset))
-        if fresh.memory is not None:  # a warm bank, so that the memory read really runs
-            with torch.no_grad():
-                fresh.memory.bank.normal_()
-                fresh.memory.fill.fill_(fresh.memory.length)
-        fresh.save_checkpoint(checkpoint)
+    checkpoint = benchmark_checkpoint(args.preset, args.checkpoint, work)
     export_kwargs = {"int8": True} if args.int8 else {}
     report = export_model(checkpoint, work / "model", verify=False, log=lambda _: None, **export_kwargs)
     model = MemPose.from_checkpoint(checkpoint).eval()
@@ -406,9 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     update_session = PoseSession(report.out_dir, threads=args.threads, memory_mode="update", **UNVERIFIED)
     frame_s_upd, frame_stages_upd, _ = whole_frames(update_session, data_dir, work / "run_update", args.frames)
 
-    feeds = {key: batches[0][key][:1] for key in ("rgb", "points", "choose_idx")}
-    for level, idx in enumerate(fps_index_chain(feeds["points"], cfg.sa_npoints)):
-        feeds[f"fps_idx{level}"] = idx
+    feeds = encoder_feeds({key: batches[0][key][:1] for key in ("rgb", "points", "choose_idx")},
+                          tuple(cfg.sa_npoints))
     flops = count_graph_flops(report.out_dir / "encoder.onnx", feeds)
     encoder_ms = float(np.median([st["encoder"] for st in stages["onnx_fp32"]]))
     ceilings = gemm_ceilings(args.threads)

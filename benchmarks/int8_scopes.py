@@ -38,13 +38,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fps import PAUSE_S, batches_of, encoder_branch_profile, synthetic_objects  # beside this script
+from fps import (  # beside this script
+    PAUSE_S,
+    batches_of,
+    benchmark_checkpoint,
+    encoder_branch_profile,
+    encoder_feeds,
+    synthetic_objects,
+)
 
 from mempose.conventions import DEFAULT_POSE_SOLVER, POSE_SOLVERS
 from mempose.export.exporter import export_model
 from mempose.export.quantize import FP32_SCOPES, quantize_model_dir
-from mempose.geometry.fps import fps_index_chain
-from mempose.model.config import PRESETS, get_preset
+from mempose.model.config import PRESETS
 from mempose.model.network import MemPose
 from mempose.runtime.ort_env import configure_global_pool, open_session
 
@@ -56,13 +62,6 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "all_int8": (),
 }
 POINT_SIDE_BRANCHES = ("point", "keypoints", "aggregation")
-
-
-def encoder_feeds(batch: dict[str, np.ndarray], npoints: tuple[int, ...]) -> dict[str, np.ndarray]:
-    feeds = {key: batch[key] for key in ("rgb", "points", "choose_idx")}
-    for level, idx in enumerate(fps_index_chain(batch["points"], npoints)):
-        feeds[f"fps_idx{level}"] = idx
-    return feeds
 
 
 def alternating_encoder_ms(graphs: dict[str, Path], feeds: dict[str, np.ndarray], threads: int,
@@ -105,17 +104,7 @@ def main(argv: list[str] | None = None) -> int:
 
     work = Path(tempfile.mkdtemp(prefix="mempose_int8_scopes_"))
     try:
-        if args.checkpoint:
-            checkpoint = Path(args.checkpoint)
-        else:
-            torch.manual_seed(0)
-            checkpoint = work / f"{args.preset}.pt"
-            fresh = MemPose(get_preset(args.preset))
-            if fresh.memory is not None:
-                with torch.no_grad():
-                    fresh.memory.bank.normal_()
-                    fresh.memory.fill.fill_(fresh.memory.length)
-            fresh.save_checkpoint(checkpoint)
+        checkpoint = benchmark_checkpoint(args.preset, args.checkpoint, work)
         fp32_dir = export_model(checkpoint, work / "fp32", verify=False, log=lambda _: None,
                                 pose_solver=args.pose_solver).out_dir
         cfg = MemPose.from_checkpoint(checkpoint).config
